@@ -1,0 +1,117 @@
+"""Milliseconds per control step of CASRL's planner at the reference configuration.
+
+Reference: population 500, 20 particles, horizon 20, 5 CEM iterations, context 200,
+learned (h + g) and prior (h) rollouts, CVaR.  Models are freshly initialised (speed
+does not depend on the weights).  In the same run a plain matmul measures the machine's
+attainable GFLOP/s, so the printed ratio survives drift on shared machines.
+
+    python bench/planning.py [--threads 1 2] [--dtype auto float32 bfloat16] [--steps 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+from casrl import RunSpec
+from casrl.registry import make_env, make_task, method_class
+from casrl.run import resolve_config
+
+REFERENCE = {
+    "cem.population": 500, "cem.elites": 50, "cem.iterations": 5,
+    "planner.horizon": 20, "planner.particles": 20, "planner.context_size": 200,
+}
+
+
+def matmul_gflops(dtype: torch.dtype, n: int = 10_000, k: int = 128, reps: int = 50) -> float:
+    a, w = torch.randn(n, k, dtype=dtype), torch.randn(k, k, dtype=dtype)
+    for _ in range(5):
+        a @ w
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        a @ w
+    return 2 * n * k * k * reps / (time.perf_counter() - t0) / 1e9
+
+
+def planner_flops(cfg, in_dim: int, obs_dim: int) -> float:
+    """Multiply-add FLOPs of the network passes in one control step (dominant cost)."""
+    def mlp(sizes):
+        return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+    rows = cfg.cem.population * cfg.planner.particles
+    h = mlp([in_dim, *cfg.ensemble.hidden, 2 * obs_dim])
+    a = cfg.anp
+    query = mlp([in_dim, *a.hidden, a.det_dim])
+    attn = 2 * cfg.planner.context_size * a.det_dim
+    dec = mlp([a.det_dim + a.latent_dim + in_dim, *a.hidden, 2 * obs_dim])
+    per_row = 2 * h + query + attn + dec  # h on learned + prior rows, g on learned rows
+    return 2.0 * per_row * rows * cfg.planner.horizon * cfg.cem.iterations
+
+
+def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None) -> dict:
+    torch.set_num_threads(threads)
+    spec = RunSpec(env=env_name, method=method, preset="paper", overrides={**REFERENCE, "planner.dtype": dtype, **(extra or {})})
+    cfg = resolve_config(spec)
+    task = make_task(env_name)
+    env = make_env(env_name)
+    m = method_class(method)(cfg, task, torch.device("cpu"), 0)
+    # pretend the models are trained so the full h + g path (with prior rollout) runs
+    m.h_trained = True
+    if hasattr(m, "g_ready"):
+        m.g_ready = True
+    obs, _ = env.reset(seed=0)
+    m.begin_episode("adapt")
+    for _ in range(cfg.planner.context_size):  # a full context of real transitions
+        a = np.asarray(env.action_space.sample(), dtype=np.float32)
+        nobs, *_ = env.step(a)
+        m.observe(obs, a, nobs, False)
+        obs = nobs
+        if len(m._ctx_obs) >= cfg.planner.context_size:
+            break
+    m.act(obs, "adapt")  # warm-up (allocations, kernel selection)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        m.act(obs, "adapt")
+        times.append(time.perf_counter() - t0)
+    ms = 1000 * float(np.median(times))
+    flops = planner_flops(cfg, m.in_dim, task.obs_dim)
+    return {
+        "env": env_name, "method": method, "threads": threads, "dtype": dtype,
+        "compute_dtype": str(m.planner.compute_dtype).replace("torch.", ""),
+        "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
+        "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--env", default="cartpole")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"])
+    ap.add_argument("--steps", type=int, default=10)
+    args = ap.parse_args()
+    print(f"config: {REFERENCE} env={args.env}")
+    print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, torch {torch.__version__}")
+    results = []
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        base = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
+        for dtype in args.dtype:
+            r = bench(args.env, threads, dtype, args.steps)
+            r["matmul_gflops_same_dtype"] = round(base[r["compute_dtype"]], 1)
+            r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
+            print(r)
+            results.append(r)
+    best2 = min((r["ms_per_step_median"] for r in results if r["threads"] == 2), default=None)
+    print(json.dumps({"benchmark": "planning", "target_ms_2_threads": 150, "best_ms_2_threads": best2, "results": results}))
+
+
+if __name__ == "__main__":
+    main()

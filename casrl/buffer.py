@@ -1,0 +1,117 @@
+"""Episodic replay and the ANP's context/target sampling, with prioritised unsafe data.
+
+The ANP learns from *episodes*, not pooled transitions: every context/target pair must
+come from one disturbance (one episode), which is what lets the latent z identify it.
+Unsafe transitions are rare because the planner avoids them; with prioritisation
+switched on they always enter the target set first (paper Sec. IV), so the likelihood
+is trained on every one of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class Episode:
+    obs: torch.Tensor  # (T, D)
+    act: torch.Tensor  # (T, A)
+    next_obs: torch.Tensor  # (T, D)
+    unsafe: torch.Tensor  # (T,) bool: the transition ends in an unsafe state
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)  # cached model inputs/targets
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def to_dict(self) -> dict:
+        return {"obs": self.obs, "act": self.act, "next_obs": self.next_obs, "unsafe": self.unsafe, "extras": self.extras}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Episode:
+        return cls(d["obs"], d["act"], d["next_obs"], d["unsafe"], dict(d.get("extras", {})))
+
+
+class EpisodicReplay:
+    """The last ``capacity`` episodes (REFERENCE: the last 100)."""
+
+    def __init__(self, capacity: int = 100) -> None:
+        self.capacity = capacity
+        self.episodes: list[Episode] = []
+
+    def add(self, episode: Episode) -> None:
+        self.episodes.append(episode)
+        if len(self.episodes) > self.capacity:
+            del self.episodes[: len(self.episodes) - self.capacity]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def transitions(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        eps = self.episodes
+        return (
+            torch.cat([e.obs for e in eps]),
+            torch.cat([e.act for e in eps]),
+            torch.cat([e.next_obs for e in eps]),
+            torch.cat([e.unsafe for e in eps]),
+        )
+
+    def state_dict(self) -> dict:
+        return {"capacity": self.capacity, "episodes": [e.to_dict() for e in self.episodes]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.capacity = state["capacity"]
+        self.episodes = [Episode.from_dict(d) for d in state["episodes"]]
+
+
+def split_context_target(
+    unsafe: torch.Tensor,
+    generator: torch.Generator,
+    max_context: int = 100,
+    extra_targets: int = 50,
+    prioritized: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of a context set C and a target set T (a superset of C) for one episode.
+
+    |C| ~ U[1, max_context) (capped by the data); T = C plus up to ``extra_targets`` more
+    points.  With ``prioritized``, every unsafe transition goes into T first and C is
+    drawn from the safe ones (the paper: unsafe data first into T, then safe data
+    uniformly into C and T); without it C and T are uniform over all transitions.
+    """
+    n = int(unsafe.shape[0])
+    if n == 0:
+        empty = torch.empty(0, dtype=torch.long)
+        return empty, empty
+    hi = max(2, min(max_context, n))
+    n_ctx = int(torch.randint(1, hi, (1,), generator=generator))
+    if prioritized:
+        unsafe_idx = torch.nonzero(unsafe, as_tuple=False).flatten()
+        safe_idx = torch.nonzero(~unsafe, as_tuple=False).flatten()
+        pool = safe_idx[torch.randperm(safe_idx.numel(), generator=generator)]
+        n_ctx = min(n_ctx, pool.numel())
+        ctx = pool[:n_ctx]
+        n_extra = min(extra_targets, pool.numel() - n_ctx)
+        target = torch.cat([unsafe_idx, ctx, pool[n_ctx : n_ctx + n_extra]])
+        if ctx.numel() == 0:  # an all-unsafe episode still gives the latent path a context
+            ctx = unsafe_idx[:1]
+        return ctx, target
+    pool = torch.randperm(n, generator=generator)
+    n_ctx = min(n_ctx, n)
+    n_extra = min(extra_targets, n - n_ctx)
+    return pool[:n_ctx], pool[: n_ctx + n_extra]
+
+
+def pad_sets(
+    xs: list[torch.Tensor], ys: list[torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Stack variable-size sets into ``(B, N, d)`` tensors and a boolean mask."""
+    n = max(1, max(x.shape[0] for x in xs))
+    B, dx, dy = len(xs), xs[0].shape[-1], ys[0].shape[-1]
+    X = torch.zeros(B, n, dx)
+    Y = torch.zeros(B, n, dy)
+    mask = torch.zeros(B, n, dtype=torch.bool)
+    for i, (x, y) in enumerate(zip(xs, ys)):
+        k = x.shape[0]
+        X[i, :k], Y[i, :k], mask[i, :k] = x, y, True
+    return X, Y, mask

@@ -1,0 +1,75 @@
+"""The method interface: what the run loop may ask of any algorithm.
+
+The loop in :mod:`casrl.run` is the only place that sequences phases, writes
+checkpoints and emits metrics; a method only acts, observes and learns.  That keeps
+every method's metrics, checkpoints and resume semantics identical by construction.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from casrl.buffer import Episode
+from casrl.config import Config
+from casrl.envs.task import TaskSpec
+
+
+class Method(ABC):
+    name: ClassVar[str]
+    #: preset tweaks: {"all": {...}, "smoke": {...}, "paper": {...}} merged into the config
+    preset: ClassVar[dict[str, dict[str, Any]]] = {}
+    #: False for methods with no pre-training phase (the run loop skips it)
+    pretrains: ClassVar[bool] = True
+
+    def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
+        self.cfg, self.task, self.device, self.seed = cfg, task, device, seed
+        self.generator = torch.Generator(device="cpu").manual_seed(seed)
+        self.np_rng = np.random.default_rng(seed)
+
+    # ---- episode life cycle ---------------------------------------------------------
+    @abstractmethod
+    def begin_episode(self, phase: str) -> None:
+        """A new episode with fresh (hidden) dynamics: drop the context, reset warm starts."""
+
+    @abstractmethod
+    def act(self, obs: np.ndarray, phase: str) -> np.ndarray: ...
+
+    def observe(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, unsafe: bool) -> None:
+        """Record a transition of the current episode (the context)."""
+
+    @abstractmethod
+    def end_episode(self, episode: Episode, phase: str) -> dict[str, float]:
+        """Learn from the finished episode (not in eval); return training diagnostics."""
+
+    def end_phase(self, phase: str) -> None:
+        """Called once when a phase's last episode is done (e.g. freeze h after pretraining)."""
+
+    @abstractmethod
+    def prediction_errors(self, episode: Episode) -> tuple[float, float]:
+        """One-step prediction MSE on (safe, unsafe) transitions, before learning from it.
+
+        NaN where the episode has no transitions of that kind or the method has no model.
+        """
+
+    # ---- checkpoints ----------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state(), "np_rng": self.np_rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+        self.np_rng.bit_generator.state = state["np_rng"]
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, unsafe: torch.Tensor) -> tuple[float, float]:
+    """Mean squared error over state dimensions, split into safe and unsafe transitions."""
+    err = ((pred - target) ** 2).mean(-1)
+    safe = err[~unsafe]
+    bad = err[unsafe]
+    return (
+        float(safe.mean()) if safe.numel() else float("nan"),
+        float(bad.mean()) if bad.numel() else float("nan"),
+    )

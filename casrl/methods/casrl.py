@@ -1,0 +1,166 @@
+"""CASRL (Chen et al. 2021): prior ensemble h + ANP disturbance model g, constrained CEM-MPC.
+
+h is learned in T_pre and then frozen (it is the *prior*); g learns the residual
+``s' - h(s, a)`` from the episodic replay, conditioned on the current episode's
+transitions, so adaptation at run time is inference (encoding the context), not
+gradient steps.  Planning rolls out h + g (learned constraint) and h alone (prior
+constraint) in one batch, and scores candidates by CVaR of the augmented return.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from casrl.buffer import Episode, EpisodicReplay, pad_sets, split_context_target
+from casrl.config import Config
+from casrl.envs.task import TaskSpec
+from casrl.methods.base import masked_mse
+from casrl.methods.model_based import ModelBasedMethod
+from casrl.models.anp import ANP, ANPContext
+from casrl.planning.rollout import StepFn
+
+
+class CASRL(ModelBasedMethod):
+    name = "casrl"
+
+    def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
+        super().__init__(cfg, task, device, seed)
+        ac = cfg.anp
+        self.g = ANP(self.in_dim, task.obs_dim, ac.hidden, ac.latent_dim, ac.det_dim, ac.heads).to(device)
+        self.g_opt = torch.optim.Adam(self.g.parameters(), lr=ac.lr)
+        self.replay = EpisodicReplay(ac.replay_episodes)
+        self.g_ready = False
+
+    # ---- g's data -----------------------------------------------------------------
+    @torch.no_grad()
+    def g_xy(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """g's standardised inputs (h's input normaliser) and residual targets (in units of h's delta std).
+
+        Sharing h's normalisers means the planner feeds g the very tensor it already
+        built for h, and g's sigma floor means "10% of a typical state change".
+        """
+        x = self.h.in_norm.normalize(self.model_input(obs, act).to(self.device))
+        resid = next_obs.to(self.device) - self.h_mean_next(obs, act)
+        return x.cpu(), (resid / self.h.out_norm.std).cpu()
+
+    def _cache_xy(self, episode: Episode) -> Episode:
+        x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+        episode.extras["x"], episode.extras["y"] = x, y
+        return episode
+
+    def train_g(self, episodes: list[Episode], updates: int) -> dict[str, float]:
+        ac = self.cfg.anp
+        if not episodes or updates == 0:
+            return {}
+        nll = kl = float("nan")
+        for _ in range(updates):
+            picks = torch.randint(len(episodes), (ac.batch_episodes,), generator=self.generator)
+            xc, yc, xt, yt = [], [], [], []
+            for i in picks.tolist():
+                ep = episodes[i]
+                ci, ti = split_context_target(ep.unsafe, self.generator, ac.max_context, ac.extra_targets, ac.prioritized)
+                xc.append(ep.extras["x"][ci]), yc.append(ep.extras["y"][ci])
+                xt.append(ep.extras["x"][ti]), yt.append(ep.extras["y"][ti])
+            Xc, Yc, Mc = (t.to(self.device) for t in pad_sets(xc, yc))
+            Xt, Yt, Mt = (t.to(self.device) for t in pad_sets(xt, yt))
+            loss, info = self.g.elbo_loss(Xc, Yc, Xt, Yt, Mc, Mt, generator=self.dev_gen)
+            if not torch.isfinite(loss):
+                raise FloatingPointError("ANP loss is not finite")
+            self.g_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.g.parameters(), 10.0)
+            self.g_opt.step()
+            nll, kl = info["nll"], info["kl"]
+        self.g_ready = True
+        return {"g_nll": nll, "g_kl": kl}
+
+    # ---- planning -----------------------------------------------------------------
+    def context(self) -> ANPContext:
+        n = self.cfg.planner.context_size
+        if not self._ctx_obs or n == 0:
+            empty = torch.zeros(1, 0, self.in_dim, device=self.device)
+            return self.g.encode(empty, torch.zeros(1, 0, self.task.obs_dim, device=self.device))
+        obs = torch.as_tensor(np.stack(self._ctx_obs[-n:]))
+        act = torch.as_tensor(np.stack(self._ctx_act[-n:]))
+        nxt = torch.as_tensor(np.stack(self._ctx_next[-n:]))
+        x, y = self.g_xy(obs, act, nxt)
+        return self.g.encode(x[None].to(self.device), y[None].to(self.device))
+
+    def learned_step(self, ctx: ANPContext) -> StepFn:
+        """h + g: one h pass over learned and prior rows together, one g decode over learned rows."""
+        layout = self.planner.layout
+        E, M = layout.members, layout.rows
+        z = self.g.sample_z(ctx, E * M, generator=self.dev_gen)  # one z per particle, held over the horizon
+        noise = self.cfg.anp.sample_noise
+        std = self.h.out_norm.std
+
+        def step(learned, prior, act):
+            both = learned if prior is None else torch.cat([learned, prior], 1)
+            acts = act if prior is None else torch.cat([act, act], 1)
+            nxt, xn = self.ensemble_step(both, acts)
+            mean, sigma = self.g.decode(ctx, xn[:, :M].reshape(1, E * M, -1), z)
+            resid = mean.float()
+            if noise:
+                resid = resid + sigma.float() * torch.randn(resid.shape, generator=self.dev_gen, device=resid.device)
+            learned_next = nxt[:, :M] + resid.reshape(E, M, -1) * std
+            return learned_next, (nxt[:, M:] if prior is not None else None)
+
+        return step
+
+    def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
+        if phase == "pretrain":
+            return self.pretrain_act(obs)
+        with torch.no_grad():
+            step = self.learned_step(self.context()) if self.g_ready else self.h_step()
+        return self.plan(obs, step, with_prior=self.cfg.planner.prior_constraint)
+
+    # ---- learning -----------------------------------------------------------------
+    def end_episode(self, episode: Episode, phase: str) -> dict[str, float]:
+        if phase == "pretrain":
+            return self.end_pretrain_episode(episode)
+        if phase == "eval":
+            return {}
+        self.replay.add(self._cache_xy(episode))
+        return self.train_g(self.replay.episodes, self.cfg.anp.updates_per_episode)
+
+    def end_phase(self, phase: str) -> None:
+        if phase == "pretrain" and self.h_trained:
+            # g_0: learn "no residual" on T_pre so the untrained ANP does not inject noise
+            eps = [self._cache_xy(e) for e in self.pretrain_data.episodes]
+            self.train_g(eps, self.cfg.anp.pretrain_updates)
+
+    @torch.no_grad()
+    def prediction_errors(self, episode: Episode) -> tuple[float, float]:
+        """h + g with a causal context: predicting transition t sees transitions [t-n, t) only."""
+        if not self.g_ready:
+            return self.h_prediction_errors(episode)
+        T = len(episode)
+        x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+        n = max(1, self.cfg.planner.context_size)
+        idx = torch.arange(T)
+        mask = (idx[None, :] < idx[:, None]) & (idx[None, :] >= idx[:, None] - n)  # (T targets, T context)
+        xs = x.to(self.device)
+        ctx = self.g.encode(xs[None].expand(T, -1, -1), y.to(self.device)[None].expand(T, -1, -1), mask.to(self.device))
+        mean, _ = self.g.decode(ctx, xs[:, None], ctx.prior_mu[:, None])
+        pred = self.h_mean_next(episode.obs, episode.act) + mean[:, 0].float() * self.h.out_norm.std
+        return masked_mse(pred.cpu(), episode.next_obs, episode.unsafe)
+
+    # ---- checkpoints --------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            **super().state_dict(),
+            "g": self.g.state_dict(),
+            "g_opt": self.g_opt.state_dict(),
+            "replay": self.replay.state_dict(),
+            "g_ready": self.g_ready,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.g.load_state_dict(state["g"])
+        self.g_opt.load_state_dict(state["g_opt"])
+        self.replay.load_state_dict(state["replay"])
+        self.g_ready = state["g_ready"]

@@ -1,0 +1,125 @@
+"""Constrained, risk-averse CEM model-predictive control (paper Sec. V).
+
+Every model-based method plans through this one class; what differs between them is
+the :class:`~casrl.planning.rollout.StepFn` they hand it (h + g for CASRL, the ensemble
+alone for PETS, the adapted network for MAML) and which constraint terms are on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from casrl.envs.task import TaskSpec
+from casrl.planning.cem import CEM, CEMConfig
+from casrl.planning.objective import augmented_return, cvar, default_lambda
+from casrl.planning.rollout import ParticleLayout, StepFn, sample_trajectories
+
+
+class PlannerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    horizon: int = Field(20, ge=1)
+    particles: int = Field(20, ge=1)
+    propagation: Literal["ts_inf", "ts_1"] = "ts_inf"
+    cvar_alpha: float = Field(0.2, gt=0.0, le=1.0, description="1.0 = risk-neutral mean over particles")
+    lam: float | None = Field(None, ge=0.0, description="penalty weight; None = 2 * max|r| * horizon")
+    delta: float = Field(0.0, ge=0.0, lt=1.0, description="allowed Pr(unsafe) per step")
+    action_cost: float = Field(0.01, ge=0.0, description="planning reward -= action_cost * ||a||^2")
+    learned_constraint: bool = True
+    prior_constraint: bool = True
+    action_constraint: bool = True
+    dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto",
+        description="network passes' precision; auto = bfloat16 for large batches on CPUs with AMX or on CUDA, else float32",
+    )
+    context_size: int = Field(200, ge=0, description="most recent transitions of the episode used as context")
+
+
+def _cpu_has_amx() -> bool:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return "amx_bf16" in fh.read(200_000)
+    except OSError:
+        return False
+
+
+#: below this many rows per network pass, bf16's cast overhead outweighs its faster matmuls
+BF16_MIN_ROWS = 4096
+
+
+def resolve_dtype(choice: str, device: torch.device, rows: int = BF16_MIN_ROWS) -> torch.dtype:
+    if choice == "float32":
+        return torch.float32
+    if choice == "bfloat16":
+        return torch.bfloat16
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    return torch.bfloat16 if (_cpu_has_amx() and rows >= BF16_MIN_ROWS) else torch.float32
+
+
+class MPCPlanner:
+    def __init__(
+        self,
+        task: TaskSpec,
+        cem_cfg: CEMConfig,
+        cfg: PlannerConfig,
+        generator: torch.Generator,
+        members: int,
+        device: torch.device,
+    ) -> None:
+        self.task, self.cfg, self.generator, self.device = task, cfg, generator, device
+        self.low = task.action_low.to(device)
+        self.high = task.action_high.to(device)
+        self.cem = CEM(cem_cfg, self.low, self.high, cfg.horizon, generator)
+        self.layout = ParticleLayout(cem_cfg.population, cfg.particles, members)
+        self.lam = cfg.lam if cfg.lam is not None else default_lambda(
+            task.max_abs_reward + cfg.action_cost * float(((self.high - self.low) ** 2).sum()), cfg.horizon
+        )
+        self.compute_dtype = resolve_dtype(cfg.dtype, device, cem_cfg.population * cfg.particles)
+
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """Network passes run in ``compute_dtype``; states and returns stay float32."""
+        if self.compute_dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.compute_dtype)
+
+    def reset(self) -> None:
+        self.cem.reset()
+
+    def score(self, obs: torch.Tensor, step: StepFn, samples: torch.Tensor, with_prior: bool) -> torch.Tensor:
+        """CVaR_alpha of the augmented return for each candidate ``(pop, H, A)``."""
+        cfg = self.cfg
+        inside = (samples >= self.low) & (samples <= self.high)
+        actions = torch.maximum(torch.minimum(samples, self.high), self.low)
+        roll = sample_trajectories(
+            obs, actions, self.task, step, self.layout, with_prior,
+            shuffle_each_step=cfg.propagation == "ts_1", generator=self.generator,
+        )
+        rewards = roll.rewards - cfg.action_cost * (actions**2).sum(-1).unsqueeze(1)
+        values = augmented_return(
+            rewards,
+            self.lam,
+            cfg.delta,
+            unsafe_learned=roll.unsafe if cfg.learned_constraint else None,
+            unsafe_prior=roll.prior_unsafe if (with_prior and cfg.prior_constraint) else None,
+            action_oob=~inside.all(-1) if cfg.action_constraint else None,
+        )
+        return cvar(values, cfg.cvar_alpha)
+
+    @torch.no_grad()
+    def plan(self, obs: torch.Tensor, step: StepFn, with_prior: bool) -> torch.Tensor:
+        """First action of the best sequence for the current state."""
+        obs = obs.to(self.device, torch.float32)
+        with self.autocast():
+            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior))
+        return seq[0].clamp(self.low, self.high)
+
+    def state_dict(self) -> dict:
+        return {"cem": self.cem.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.cem.load_state_dict(state["cem"])

@@ -1,0 +1,199 @@
+"""The run loop (the paper's Alg. 2 around any method): pretrain -> adapt -> evaluate.
+
+This is the library's one entry point for the CLI and the workers.  It alone decides
+the episode schedule, emits metrics and checkpoints, so resume semantics are the same
+for every method: after each episode the complete state (models, optimisers, buffers,
+RNGs, counters) is saved; a resumed run replays nothing but the episode in flight and
+produces the same numbers as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from casrl.buffer import Episode
+from casrl.checkpoint import CheckpointStore
+from casrl.config import Config, build_config
+from casrl.device import select_device, set_threads
+from casrl.methods.base import Method
+from casrl.registry import disturbance_space, make_env, make_task, method_class
+from casrl.sinks import MetricsSink
+from casrl.spec import RunSpec
+
+PHASES = ("pretrain", "adapt", "eval")
+_PHASE_CODE = {"pretrain": 0, "adapt": 1, "eval": 2}
+
+
+class RunStopped(Exception):
+    """``should_stop()`` asked the run to stop; state up to the last finished episode is saved."""
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    phase: str
+    index: int  # index within the phase
+    cell: str | None
+    params: dict[str, float]
+    env_seed: int
+
+
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
+
+
+def build_schedule(cfg: Config, env: str, seed: int, pretrains: bool) -> list[EpisodePlan]:
+    """Every episode of the run, decided up front from the seed alone (no RNG state needed)."""
+    space = disturbance_space(env)
+    plans: list[EpisodePlan] = []
+    if pretrains:
+        n_pre = cfg.pretrain.random_episodes + cfg.pretrain.mpc_episodes
+        for i in range(n_pre):
+            plans.append(EpisodePlan("pretrain", i, None, space.nominal(), _seed(seed, 0, i)))
+    for i in range(cfg.adapt_episodes):
+        params = space.sample(np.random.default_rng(_seed(seed, 1, i, 7)))
+        plans.append(EpisodePlan("adapt", i, None, params, _seed(seed, 1, i)))
+    ev = cfg.eval
+    if ev.mode == "grid":
+        cells = space.grid(ev.grid_size, ev.grid_axes)
+        i = 0
+        for cell in cells:
+            for _ in range(ev.episodes_per_cell):
+                plans.append(EpisodePlan("eval", i, cell.cell, dict(cell.params), _seed(seed, 2, i)))
+                i += 1
+    else:
+        for i in range(ev.sample_episodes):
+            params = space.sample(np.random.default_rng(_seed(seed, 2, i, 8)))
+            plans.append(EpisodePlan("eval", i, f"sample-{i}", params, _seed(seed, 2, i)))
+    return plans
+
+
+def run_episode(
+    env: Any, method: Method, plan: EpisodePlan, should_stop: Callable[[], bool] | None
+) -> dict[str, Any]:
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=plan.env_seed, options={"params": plan.params})
+    method.begin_episode(plan.phase)
+    obs_l, act_l, next_l, unsafe_l = [], [], [], []
+    total_reward, plan_s = 0.0, 0.0
+    while True:
+        if should_stop is not None and should_stop():
+            raise RunStopped(f"stopped during {plan.phase} episode {plan.index}")
+        t0 = time.perf_counter()
+        action = method.act(obs, plan.phase)
+        plan_s += time.perf_counter() - t0
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        unsafe = bool(info["cost"] > 0)
+        method.observe(obs, action, next_obs, unsafe)
+        obs_l.append(obs), act_l.append(action), next_l.append(next_obs), unsafe_l.append(unsafe)
+        total_reward += float(reward)
+        obs = next_obs
+        if terminated or truncated:
+            break
+    episode = Episode(
+        torch.as_tensor(np.stack(obs_l), dtype=torch.float32),
+        torch.as_tensor(np.stack(act_l), dtype=torch.float32),
+        torch.as_tensor(np.stack(next_l), dtype=torch.float32),
+        torch.as_tensor(unsafe_l, dtype=torch.bool),
+    )
+    steps = len(episode)
+    mse_safe, mse_unsafe = method.prediction_errors(episode)  # before learning from it
+    train_info = method.end_episode(episode, plan.phase)
+    violations = int(episode.unsafe.sum())
+    metrics = {
+        "return": total_reward,
+        "violation_rate": violations / steps,
+        "violation_count": float(violations),
+        "mse_safe": mse_safe,
+        "mse_unsafe": mse_unsafe,
+        "planning_ms": 1000.0 * plan_s / steps,
+        "wall_s": time.perf_counter() - start,
+        "steps": float(steps),
+        **{k: float(v) for k, v in train_info.items()},
+    }
+    return {"phase": plan.phase, "episode": plan.index, "cell": plan.cell, "params": plan.params, "metrics": metrics}
+
+
+def _serialize(state: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+
+def resolve_config(spec: RunSpec) -> Config:
+    return build_config(spec.env, spec.preset, method_class(spec.method).preset, spec.overrides, spec.episodes)
+
+
+def run(
+    run_spec: RunSpec,
+    sink: MetricsSink,
+    checkpoint_store: CheckpointStore,
+    resume: bool = True,
+    should_stop: Callable[[], bool] | None = None,
+    on_episode: Callable[[dict[str, Any], int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) one job: ``run_spec`` -> metrics in ``sink``, state in ``checkpoint_store``.
+
+    Raises :class:`RunStopped` when ``should_stop`` fires and ``FloatingPointError`` on a
+    non-finite loss.  Returns a small summary (per-phase mean return and violation rate).
+    """
+    cfg = resolve_config(run_spec)
+    set_threads(run_spec.threads)
+    device = select_device(run_spec.device)
+    cls = method_class(run_spec.method)
+    task = make_task(run_spec.env, cfg.env.episode_steps)
+    env = make_env(run_spec.env, cfg.env.episode_steps, **cfg.env.kwargs)
+    method: Method = cls(cfg, task, device, run_spec.seed)
+    schedule = build_schedule(cfg, run_spec.env, run_spec.seed, cls.pretrains)
+    fingerprint = json.dumps(
+        {"spec": run_spec.model_dump(exclude={"device", "threads"}), "config": cfg.model_dump()}, sort_keys=True
+    )
+
+    done = 0
+    if resume and (latest := checkpoint_store.latest()) is not None:
+        state = torch.load(io.BytesIO(latest[1]), weights_only=False, map_location=device)
+        if state["fingerprint"] != fingerprint:
+            raise ValueError("the checkpoint belongs to a different run specification or configuration")
+        method.load_state_dict(state["method"])
+        torch.set_rng_state(state["torch_rng"])
+        done = state["done"]
+
+    summary: dict[str, list[dict[str, float]]] = {p: [] for p in PHASES}
+    try:
+        for k in range(done, len(schedule)):
+            plan = schedule[k]
+            record = run_episode(env, method, plan, should_stop)
+            last_of_phase = k + 1 == len(schedule) or schedule[k + 1].phase != plan.phase
+            if last_of_phase:
+                method.end_phase(plan.phase)
+            sink.write([record])  # before the checkpoint: a crash in between replays, never loses
+            checkpoint_store.save(
+                k + 1,
+                _serialize(
+                    {"fingerprint": fingerprint, "done": k + 1, "method": method.state_dict(), "torch_rng": torch.get_rng_state()}
+                ),
+            )
+            summary[plan.phase].append(record["metrics"])
+            if on_episode is not None:
+                on_episode(record, k + 1, len(schedule))
+    finally:
+        env.close()
+
+    def mean(rows: list[dict[str, float]], key: str) -> float | None:
+        return float(np.mean([r[key] for r in rows])) if rows else None
+
+    return {
+        "episodes": len(schedule),
+        "resumed_from": done,
+        **{
+            phase: {"episodes": len(rows), "return": mean(rows, "return"), "violation_rate": mean(rows, "violation_rate")}
+            for phase, rows in summary.items()
+        },
+    }

@@ -1,0 +1,1 @@
+"""The experiment service: HTTP API, CLI, and the local stack around the casrl library."""

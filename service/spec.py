@@ -1,0 +1,343 @@
+"""What a researcher submits: one experiment = environments x methods x seeds.
+
+Everything is checked before a single job exists: unknown names, bad override keys
+(the library's config tree forbids extras, so it is asked to build each job's config),
+job counts and grid sizes.  A spec that passes here produces jobs that can start.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+MAX_JOBS = 10_000
+MAX_GRID_CELLS = 400
+MAX_GRID_AXIS = 50
+MAX_SEED = 2**31 - 1
+_DOTTED = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+_DEVICE = r"^(cpu|auto|cuda(:[0-9]{1,2})?)$"
+_QUEUE = r"^[a-z][a-z0-9_-]{0,31}$"
+
+
+def known_envs() -> list[str]:
+    from casrl import available_envs
+
+    return sorted(available_envs())
+
+
+def known_methods() -> list[str]:
+    from casrl import available_methods
+
+    return sorted(available_methods())
+
+
+def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
+    if len(value) > 200:
+        raise ValueError("at most 200 override keys")
+    for key in value:
+        if not _DOTTED.match(key):
+            raise ValueError(f"override key {key!r} is not a dotted name like 'cem.population'")
+    if len(json.dumps(value, default=str)) > 20_000:
+        raise ValueError("overrides too large (over 20,000 characters as JSON)")
+    return value
+
+
+class MethodSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(..., description="method name, see casrl.available_methods()", max_length=64)
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, description="dotted config keys for this method only, over the experiment's"
+    )
+
+    @field_validator("name")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        known = known_methods()
+        if v not in known:
+            raise ValueError(f"unknown method {v!r}; known: {known}")
+        return v
+
+    @field_validator("overrides")
+    @classmethod
+    def _overrides(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_overrides(v)
+
+
+class GridSpec(BaseModel):
+    """The final evaluation over the disturbance space (the paper's heatmaps)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["grid", "sample"] = "grid"
+    size: int | dict[str, int] = Field(3, description="points per axis, or {axis: points}")
+    axes: list[str] | None = Field(None, description="parameters to vary; default: all of the environment's")
+    episodes_per_cell: int = Field(1, ge=1, le=100)
+    sample_episodes: int | None = Field(None, ge=0, le=10_000, description="episodes in 'sample' mode")
+
+    @field_validator("size")
+    @classmethod
+    def _sizes(cls, v: int | dict[str, int]) -> int | dict[str, int]:
+        sizes = v.values() if isinstance(v, dict) else [v]
+        if isinstance(v, dict) and not v:
+            raise ValueError("size mapping must name at least one axis")
+        for n in sizes:
+            if not 1 <= n <= MAX_GRID_AXIS:
+                raise ValueError(f"grid size per axis must be in [1, {MAX_GRID_AXIS}], got {n}")
+        return v
+
+    def overrides(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "eval.mode": self.mode,
+            "eval.grid_size": self.size,
+            "eval.episodes_per_cell": self.episodes_per_cell,
+        }
+        if self.axes is not None:
+            out["eval.grid_axes"] = list(self.axes)
+        if self.sample_episodes is not None:
+            out["eval.sample_episodes"] = self.sample_episodes
+        return out
+
+
+class Resources(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field("cpu", pattern=_DEVICE, description="'cpu', 'auto', 'cuda' or 'cuda:N'; resolved in the work-horse")
+    threads: int | None = Field(None, ge=1, le=64, description="torch threads per job; None = the worker's default")
+    queue: str | None = Field(None, pattern=_QUEUE, description="worker queue; default 'cpu', or 'gpu' for a cuda device")
+    timeout_s: int | None = Field(None, ge=60, le=30 * 24 * 3600, description="per-job time limit")
+
+
+class ExperimentSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field("experiment", min_length=1, max_length=200)
+    env: str | list[str] = Field(..., description="environment name(s), see casrl.available_envs()")
+    methods: list[MethodSpec] = Field(..., min_length=1, max_length=32, description="names or {name, overrides}")
+    seeds: int | list[int] = Field(1, description="a count (seeds 0..n-1) or an explicit list")
+    episodes: int | None = Field(None, ge=1, le=100_000, description="adaptive episodes; None keeps the preset's")
+    preset: Literal["smoke", "paper"] = "smoke"
+    overrides: dict[str, Any] = Field(default_factory=dict, description="dotted config keys for every job")
+    grid: GridSpec | None = None
+    resources: Resources = Field(default_factory=Resources)
+    priority: Literal["low", "normal", "high"] = "normal"
+
+    @field_validator("env")
+    @classmethod
+    def _envs(cls, v: str | list[str]) -> str | list[str]:
+        names = [v] if isinstance(v, str) else v
+        if not names:
+            raise ValueError("at least one environment")
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate environments in {names}")
+        known = known_envs()
+        for name in names:
+            if name not in known:
+                raise ValueError(f"unknown environment {name!r}; known: {known}")
+        return v
+
+    @field_validator("methods", mode="before")
+    @classmethod
+    def _method_shorthand(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            v = [v]
+        if isinstance(v, list):
+            return [{"name": m} if isinstance(m, str) else m for m in v]
+        return v
+
+    @field_validator("methods")
+    @classmethod
+    def _unique_methods(cls, v: list[MethodSpec]) -> list[MethodSpec]:
+        names = [m.name for m in v]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate methods in {names}")
+        return v
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: int | list[int]) -> int | list[int]:
+        if isinstance(v, int):
+            if not 1 <= v <= MAX_JOBS:
+                raise ValueError(f"seed count must be in [1, {MAX_JOBS}], got {v}")
+            return v
+        if not v:
+            raise ValueError("seed list must not be empty")
+        if len(set(v)) != len(v):
+            raise ValueError("seed list has duplicates")
+        for s in v:
+            if not 0 <= s <= MAX_SEED:
+                raise ValueError(f"seeds must be in [0, {MAX_SEED}], got {s}")
+        return v
+
+    @field_validator("overrides")
+    @classmethod
+    def _overrides(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return _check_overrides(v)
+
+    @model_validator(mode="after")
+    def _bounds(self) -> ExperimentSpec:
+        n_jobs = len(self.envs) * len(self.methods) * len(self.seed_list)
+        if n_jobs > MAX_JOBS:
+            raise ValueError(f"seeds: {n_jobs} jobs (envs x methods x seeds) exceed the limit of {MAX_JOBS}")
+        if self.grid is not None:
+            for env in self.envs:
+                cells = grid_cells(env, self.grid)
+                if cells is not None and cells * self.grid.episodes_per_cell > MAX_GRID_CELLS:
+                    raise ValueError(
+                        f"grid: {cells} cells x {self.grid.episodes_per_cell} episodes for {env!r} "
+                        f"exceed the limit of {MAX_GRID_CELLS} evaluation episodes"
+                    )
+        return self
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def envs(self) -> list[str]:
+        return [self.env] if isinstance(self.env, str) else list(self.env)
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
+
+    @property
+    def job_count(self) -> int:
+        return len(self.envs) * len(self.methods) * len(self.seed_list)
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    def spec_hash(self) -> str:
+        return hashlib.sha256(self.canonical_json().encode()).hexdigest()
+
+    def queue(self) -> str:
+        if self.resources.queue:
+            return self.resources.queue
+        return "gpu" if self.resources.device.startswith("cuda") else "cpu"
+
+    def run_overrides(self, method: MethodSpec) -> dict[str, Any]:
+        """Experiment overrides < grid < the method's own overrides."""
+        out = dict(self.overrides)
+        if self.grid is not None:
+            out.update(self.grid.overrides())
+        out.update(method.overrides)
+        return out
+
+    def expand(self) -> list[JobPlan]:
+        """One plan per (env, method, seed), in a stable order."""
+        plans = []
+        for env in self.envs:
+            for method in self.methods:
+                overrides = self.run_overrides(method)
+                for seed in self.seed_list:
+                    plans.append(
+                        JobPlan(
+                            env=env,
+                            method=method.name,
+                            seed=seed,
+                            run_spec={
+                                "env": env,
+                                "method": method.name,
+                                "seed": seed,
+                                "episodes": self.episodes,
+                                "preset": self.preset,
+                                "overrides": overrides,
+                                "device": self.resources.device,
+                                "threads": self.resources.threads,
+                            },
+                        )
+                    )
+        return plans
+
+    def check_configs(self) -> None:
+        """Builds each job's config once per (env, method) so a bad override fails at submission.
+
+        Layers are added one at a time so the error names the layer that broke it.
+        """
+        grid = self.grid.overrides() if self.grid is not None else {}
+        for env in self.envs:
+            for i, method in enumerate(self.methods):
+                layers = [
+                    ("overrides", dict(self.overrides)),
+                    ("grid", {**self.overrides, **grid}),
+                    (f"methods.{i}.overrides", self.run_overrides(method)),
+                ]
+                for field, overrides in layers:
+                    try:
+                        _build_config(env, method.name, self.preset, overrides, self.episodes)
+                    except ValueError as exc:  # pydantic.ValidationError is a ValueError
+                        raise SpecError(field, _short(exc)) from exc
+
+
+@dataclass(frozen=True)
+class JobPlan:
+    env: str
+    method: str
+    seed: int
+    run_spec: dict[str, Any]
+
+
+class SpecError(ValueError):
+    """A spec that parsed but cannot run; ``field`` names the offending part."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+def _short(exc: Exception) -> str:
+    """pydantic's multi-line message, without its documentation links."""
+    lines = [ln for ln in str(exc).splitlines() if "errors.pydantic.dev" not in ln]
+    return " ".join(ln.strip() for ln in lines)[:1000]
+
+
+def _build_config(env: str, method: str, preset: str, overrides: dict[str, Any], episodes: int | None) -> Any:
+    from casrl.config import build_config
+
+    method_preset = None
+    try:
+        from casrl import registry
+
+        getter = getattr(registry, "method_preset", None)
+        if getter is not None:
+            method_preset = getter(method)
+    except ImportError:
+        pass
+    return build_config(env, preset, method_preset, overrides, episodes)
+
+
+def grid_cells(env: str, grid: GridSpec) -> int | None:
+    """How many cells ``grid`` has for ``env`` (None when the env's space is unknown here)."""
+    if grid.mode != "grid":
+        return grid.sample_episodes or 0
+    if isinstance(grid.size, dict):
+        return math.prod(grid.size.values())
+    n_axes = len(grid.axes) if grid.axes is not None else _space_size(env)
+    if n_axes is None:
+        return None
+    return grid.size**n_axes
+
+
+def _space_size(env: str) -> int | None:
+    try:
+        from casrl import registry
+
+        space = registry.disturbance_space(env)  # type: ignore[attr-defined]
+        return len(space.names)
+    except (ImportError, AttributeError, KeyError, ValueError):
+        return None
+
+
+def load_spec_file(path: str | Path) -> ExperimentSpec:
+    """A YAML (or JSON) spec file for the CLI."""
+    data = yaml.safe_load(Path(path).read_text())
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a spec file must hold a mapping")
+    return ExperimentSpec.model_validate(data)

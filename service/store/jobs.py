@@ -1,0 +1,387 @@
+"""The job state machine, as conditional UPDATEs.
+
+    queued --claim--> running --finish--> finished
+       ^                 |  \\--fail----> failed
+       |                 |   \\-stop----> cancelled (cancel requested while running)
+       +---requeue-------+ (SIGTERM, or lost: heartbeat too old)
+    queued --cancel--> cancelled;  failed/cancelled --retry--> queued
+
+``attempt`` is a fencing token: every re-enqueue increments it, and every write a worker
+makes is conditioned on the row still carrying the worker's attempt.  A worker that was
+declared lost but is in fact alive (a long GC pause, a network split) finds its
+heartbeat refused and stops; it can never overwrite the state of the execution that
+replaced it.  Several reapers may run at once: only the one whose UPDATE matches wins.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import uuid
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import and_, insert, or_, select, update
+from sqlalchemy.orm import Session
+
+from service.queue import Delivery, physical_queue
+from service.settings import Settings
+from service.spec import ExperimentSpec
+from service.store.events import append_event, append_events
+from service.store.models import ACTIVE_STATUSES, Experiment, Job
+from service.store.types import utcnow
+
+
+class IdempotencyConflict(Exception):
+    """The Idempotency-Key was used before with a different spec."""
+
+
+class InvalidTransition(Exception):
+    pass
+
+
+def new_experiment_id() -> str:
+    return "exp_" + uuid.uuid4().hex[:16]
+
+
+def job_id_for(experiment_id: str, env: str, method: str, seed: int) -> str:
+    """Deterministic and path-safe: the same (experiment, env, method, seed) is one job."""
+    digest = hashlib.sha256(f"{experiment_id}/{env}/{method}/{seed}".encode()).hexdigest()
+    return "job_" + digest[:24]
+
+
+def _delivery(job: Job) -> Delivery:
+    return Delivery(job_id=job.id, attempt=job.attempt, queue=job.queue, timeout_s=job.timeout_s)
+
+
+@dataclass
+class Created:
+    experiment: Experiment
+    created: bool
+    deliveries: list[Delivery]
+
+
+def create_experiment(
+    session: Session, spec: ExperimentSpec, settings: Settings, idempotency_key: str | None = None
+) -> Created:
+    """Stores the experiment and its jobs; an existing Idempotency-Key returns the original."""
+    spec_hash = spec.spec_hash()
+    if idempotency_key is not None:
+        existing = session.scalars(select(Experiment).where(Experiment.idempotency_key == idempotency_key)).first()
+        if existing is not None:
+            if existing.spec_hash != spec_hash:
+                raise IdempotencyConflict(idempotency_key)
+            return Created(existing, False, [])
+
+    now = utcnow()
+    exp = Experiment(
+        id=new_experiment_id(),
+        name=spec.name,
+        spec=spec.model_dump(mode="json"),
+        spec_hash=spec_hash,
+        idempotency_key=idempotency_key,
+        priority=spec.priority,
+        job_count=spec.job_count,
+        event_seq=0,
+        created_at=now,
+    )
+    session.add(exp)
+    session.flush()
+    queue = physical_queue(spec.queue(), spec.priority)
+    timeout = spec.resources.timeout_s or settings.job_timeout_s
+    rows = []
+    for plan in spec.expand():
+        jid = job_id_for(exp.id, plan.env, plan.method, plan.seed)
+        rows.append(
+            {
+                "id": jid,
+                "experiment_id": exp.id,
+                "key": f"{exp.id}/{plan.env}/{plan.method}/{plan.seed}",
+                "env": plan.env,
+                "method": plan.method,
+                "seed": plan.seed,
+                "run_spec": plan.run_spec,
+                "queue": queue,
+                "timeout_s": timeout,
+                "status": "queued",
+                "attempt": 1,
+                "max_attempts": settings.max_attempts,
+                "lost_count": 0,
+                "episodes_done": 0,
+                "cancel_requested": False,
+                "enqueued_at": now,
+                "created_at": now,
+                "updated_at": now,
+            }
+        )
+    for start in range(0, len(rows), 1000):
+        session.execute(insert(Job), rows[start : start + 1000])
+    append_event(session, exp.id, "experiment.created", {"name": exp.name, "job_count": exp.job_count})
+    deliveries = [Delivery(r["id"], 1, queue, int(timeout)) for r in rows]
+    return Created(exp, True, deliveries)
+
+
+def _status_event(session: Session, job: Job | Any, status: str, **extra: Any) -> None:
+    append_event(
+        session,
+        job.experiment_id,
+        "job.status",
+        {"status": status, "attempt": extra.pop("attempt", job.attempt), **extra},
+        job_id=job.id,
+    )
+
+
+def _update_returning(session: Session, stmt: Any) -> Job | None:
+    row = session.execute(stmt.returning(Job.id)).first()
+    if row is None:
+        return None
+    session.expire_all()
+    return session.get(Job, row[0])
+
+
+def claim(session: Session, job_id: str, attempt: int, worker: str) -> Job | None:
+    """queued -> running for this execution, or None if the execution is stale or cancelled."""
+    now = utcnow()
+    job = _update_returning(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == attempt, Job.status == "queued", Job.cancel_requested.is_(False))
+        .values(status="running", worker=worker, heartbeat_at=now, started_at=now, updated_at=now),
+    )
+    if job is not None:
+        _status_event(session, job, "running", worker=worker)
+    return job
+
+
+@dataclass(frozen=True)
+class Beat:
+    alive: bool  # False: this execution has been replaced or ended elsewhere: stop now
+    cancel: bool
+
+
+def heartbeat(session: Session, job_id: str, attempt: int, progress: dict[str, Any] | None = None) -> Beat:
+    values: dict[str, Any] = {"heartbeat_at": utcnow()}
+    if progress:
+        values.update({k: v for k, v in progress.items() if k in _PROGRESS_KEYS})
+    row = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == attempt, Job.status == "running")
+        .values(**values)
+        .returning(Job.cancel_requested)
+    ).first()
+    if row is None:
+        return Beat(alive=False, cancel=False)
+    return Beat(alive=True, cancel=bool(row[0]))
+
+
+def peek(session: Session, job_id: str, attempt: int) -> Beat:
+    """The cheap read between heartbeats: is this execution still current, is cancel asked?"""
+    row = session.execute(select(Job.attempt, Job.status, Job.cancel_requested).where(Job.id == job_id)).first()
+    if row is None or row[0] != attempt or row[1] != "running":
+        return Beat(alive=False, cancel=False)
+    return Beat(alive=True, cancel=bool(row[2]))
+
+
+_PROGRESS_KEYS = {"episodes_done", "episodes_total", "current_phase", "current_episode"}
+
+
+def _end(session: Session, job_id: str, attempt: int, status: str, **values: Any) -> Job | None:
+    now = utcnow()
+    job = _update_returning(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == attempt, Job.status == "running")
+        .values(status=status, finished_at=now, updated_at=now, **values),
+    )
+    if job is not None:
+        extra = {"error": values["error"]} if values.get("error") else {}
+        _status_event(session, job, status, **extra)
+    return job
+
+
+def finish(session: Session, job_id: str, attempt: int, summary: dict[str, Any]) -> Job | None:
+    job = session.get(Job, job_id)
+    done = {"episodes_done": job.episodes_total} if job is not None and job.episodes_total else {}
+    return _end(session, job_id, attempt, "finished", summary=summary, error=None, traceback=None, **done)
+
+
+def fail(session: Session, job_id: str, attempt: int, error: str, tb: str | None) -> Job | None:
+    return _end(session, job_id, attempt, "failed", error=error[:4000], traceback=(tb or "")[-20_000:] or None)
+
+
+def stop_cancelled(session: Session, job_id: str, attempt: int) -> Job | None:
+    return _end(session, job_id, attempt, "cancelled", error=None)
+
+
+def requeue(
+    session: Session, job_id: str, attempt: int, *, reason: str, lost: bool
+) -> Delivery | None:
+    """running(attempt) -> queued(attempt + 1); the max_attempts-th loss fails the job instead.
+
+    ``max_attempts`` bounds executions that were *lost* (worker or machine gone):
+    preemption (SIGTERM) does not count, it is not the job's fault.
+    Returns the delivery to enqueue, or None when another process got there first or the
+    job has failed for good.
+    """
+    job = session.get(Job, job_id)
+    if job is None or job.attempt != attempt or job.status != "running":
+        return None
+    now = utcnow()
+    lost_count = job.lost_count + (1 if lost else 0)
+    if lost and lost_count >= job.max_attempts:
+        _end(
+            session,
+            job_id,
+            attempt,
+            "failed",
+            lost_count=lost_count,
+            error=f"lost {lost_count} time(s), last: {reason}; max_attempts={job.max_attempts} reached",
+            traceback=None,
+        )
+        return None
+    if job.cancel_requested:
+        stop_cancelled(session, job_id, attempt)
+        return None
+    result = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == attempt, Job.status == "running")
+        .values(
+            status="queued",
+            attempt=attempt + 1,
+            lost_count=lost_count,
+            worker=None,
+            heartbeat_at=None,
+            enqueued_at=now,
+            updated_at=now,
+        )
+    )
+    if result.rowcount != 1:
+        return None
+    session.expire_all()
+    job = session.get(Job, job_id)
+    assert job is not None
+    _status_event(session, job, "queued", reason=reason, lost=lost)
+    return _delivery(job)
+
+
+def stale_running(session: Session, timeout_s: float, limit: int = 500) -> list[tuple[str, int]]:
+    cutoff = utcnow() - timedelta(seconds=timeout_s)
+    rows = session.execute(
+        select(Job.id, Job.attempt)
+        .where(
+            Job.status == "running",
+            or_(Job.heartbeat_at < cutoff, and_(Job.heartbeat_at.is_(None), Job.started_at < cutoff)),
+        )
+        .limit(limit)
+    ).all()
+    return [(r[0], r[1]) for r in rows]
+
+
+def old_queued(session: Session, older_than_s: float, limit: int = 2000) -> list[tuple[str, int]]:
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    rows = session.execute(
+        select(Job.id, Job.attempt)
+        .where(Job.status == "queued", Job.enqueued_at < cutoff)
+        .order_by(Job.enqueued_at)
+        .limit(limit)
+    ).all()
+    return [(r[0], r[1]) for r in rows]
+
+
+def redeliver(session: Session, job_id: str, attempt: int) -> Delivery | None:
+    """A queued job whose RQ entry vanished gets a fresh execution (attempt + 1)."""
+    now = utcnow()
+    job = _update_returning(
+        session,
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == attempt, Job.status == "queued")
+        .values(attempt=attempt + 1, enqueued_at=now, updated_at=now),
+    )
+    if job is None:
+        return None
+    _status_event(session, job, "queued", reason="redelivered: queue entry missing")
+    return _delivery(job)
+
+
+def cancel_job(session: Session, job_id: str) -> tuple[Job, list[tuple[str, int]]]:
+    """Queued: cancelled now.  Running: flagged; the job stops at its next control poll.
+
+    Returns the job and the queued executions whose RQ entries can be dropped.
+    """
+    job = session.get(Job, job_id)
+    if job is None:
+        raise KeyError(job_id)
+    now = utcnow()
+    if job.status == "queued":
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.status == "queued")
+            .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now)
+        )
+        _status_event(session, job, "cancelled")
+        session.expire_all()
+        return session.get(Job, job_id), [(job.id, job.attempt)]  # type: ignore[return-value]
+    if job.status == "running" and not job.cancel_requested:
+        session.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True, updated_at=now))
+        _status_event(session, job, "running", cancel_requested=True)
+        session.expire_all()
+        return session.get(Job, job_id), []  # type: ignore[return-value]
+    return job, []
+
+
+def cancel_experiment(session: Session, experiment_id: str) -> list[tuple[str, int]]:
+    now = utcnow()
+    queued = session.execute(
+        update(Job)
+        .where(Job.experiment_id == experiment_id, Job.status == "queued")
+        .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now)
+        .returning(Job.id, Job.attempt)
+    ).all()
+    running = session.execute(
+        update(Job)
+        .where(Job.experiment_id == experiment_id, Job.status == "running", Job.cancel_requested.is_(False))
+        .values(cancel_requested=True, updated_at=now)
+        .returning(Job.id, Job.attempt)
+    ).all()
+    events = [(r[0], "job.status", {"status": "cancelled", "attempt": r[1]}) for r in queued]
+    events += [(r[0], "job.status", {"status": "running", "attempt": r[1], "cancel_requested": True}) for r in running]
+    append_events(session, experiment_id, events)
+    return [(r[0], r[1]) for r in queued]
+
+
+def retry_job(session: Session, job_id: str) -> Delivery:
+    """failed/cancelled -> queued with a fresh attempt budget; resumes from the last checkpoint."""
+    job = session.get(Job, job_id)
+    if job is None:
+        raise KeyError(job_id)
+    if job.status not in ("failed", "cancelled"):
+        raise InvalidTransition(f"job {job_id} is {job.status}; only failed or cancelled jobs can be retried")
+    now = utcnow()
+    result = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.attempt == job.attempt, Job.status.in_(("failed", "cancelled")))
+        .values(
+            status="queued",
+            attempt=job.attempt + 1,
+            lost_count=0,
+            cancel_requested=False,
+            error=None,
+            traceback=None,
+            worker=None,
+            heartbeat_at=None,
+            finished_at=None,
+            enqueued_at=now,
+            updated_at=now,
+        )
+    )
+    if result.rowcount != 1:
+        raise InvalidTransition(f"job {job_id} changed while retrying; try again")
+    session.expire_all()
+    job = session.get(Job, job_id)
+    assert job is not None
+    _status_event(session, job, "queued", reason="retry")
+    return _delivery(job)
+
+
+def is_active(status: str) -> bool:
+    return status in ACTIVE_STATUSES

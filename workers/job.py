@@ -1,0 +1,158 @@
+"""The RQ job: one (experiment, env, method, seed) run, executed in a forked work-horse.
+
+The RQ payload is only ``(job_id, attempt)``; the database row says what to run.  The
+job claims its row (queued -> running for exactly this attempt), beats, runs the library
+with a database sink and an fsspec checkpoint store, and resumes from the latest
+checkpoint when it is a re-run.  Every ending is recorded in the row:
+
+* finished: the summary;
+* an exception or a NaN loss: failed, with the error and traceback;
+* cancel requested: cancelled, keeping every finished episode;
+* SIGTERM (preemption): requeued with the next attempt: the last finished episode is
+  already checkpointed, so nothing is lost;
+* superseded (a reaper declared this execution lost): stop and write nothing.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import signal
+import socket
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+from service.queue import JobQueue
+from service.settings import Settings, get_settings
+from service.store import jobs as transitions
+from service.store.artifacts import open_store
+from service.store.db import Database
+from workers import signals
+from workers.checkpoints import FsspecCheckpointStore
+from workers.heartbeat import Heartbeat, StopFlag
+from workers.sink import DbMetricsSink
+
+log = logging.getLogger(__name__)
+
+try:  # the library's stop exception; a stand-in keeps the service importable without it
+    from casrl.run import RunStopped  # type: ignore[attr-defined]
+except ImportError:  # pragma: no cover - only before the library defines it
+
+    class RunStopped(Exception):  # type: ignore[no-redef]
+        pass
+
+
+def load_runner(spec: str) -> Callable[..., dict[str, Any]]:
+    """``module:function``; the library's ``casrl:run`` unless settings say otherwise."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name or "run")
+
+
+def resolve_device(device: str) -> str:
+    """Resolved here, in the work-horse: the parent never touches CUDA."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def build_run_spec(run_spec: dict[str, Any], settings: Settings) -> Any:
+    from casrl.spec import RunSpec
+
+    data = dict(run_spec)
+    data["device"] = resolve_device(data.get("device") or "cpu")
+    if data.get("threads") is None:
+        data["threads"] = settings.worker_threads
+    return RunSpec(**data)
+
+
+def _set_threads(threads: int | None) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
+
+
+def run_job(job_id: str, attempt: int) -> dict[str, Any]:
+    settings = get_settings()
+    db = Database.from_url(settings.resolved_database_url)
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    with db.write() as session:
+        job = transitions.claim(session, job_id, attempt, worker)
+        if job is None:
+            log.info("job %s attempt %s is stale or cancelled: skipped", job_id, attempt)
+            return {"skipped": True}
+        experiment_id, run_spec = job.experiment_id, dict(job.run_spec)
+
+    if signal.getsignal(signal.SIGTERM) is not signals.on_sigterm:
+        signals.install_horse_handlers()  # run outside CasrlWorker (e.g. a plain rq worker)
+    stop = StopFlag()
+    beat = Heartbeat(db, job_id, attempt, stop, settings.heartbeat_s, settings.control_poll_s)
+    beat.start()
+    try:
+        spec = build_run_spec(run_spec, settings)
+        _set_threads(spec.threads)
+        sink = DbMetricsSink(db, experiment_id, job_id)
+        store = FsspecCheckpointStore(open_store(settings.resolved_artifact_url, settings.artifact_options), job_id)
+        runner = load_runner(settings.runner)
+        summary = runner(spec, sink, store, resume=True, should_stop=stop, on_episode=beat.on_episode)
+    except RunStopped:
+        beat.halt()
+        return _stopped(db, settings, job_id, attempt, stop.reason or "stopped")
+    except BaseException as exc:  # noqa: BLE001 - every failure is recorded, then re-raised for RQ
+        beat.halt()
+        if stop() and isinstance(exc, (SystemExit, KeyboardInterrupt)):
+            return _stopped(db, settings, job_id, attempt, stop.reason or "stopped")
+        error = f"{type(exc).__name__}: {exc}"
+        with db.write() as session:
+            transitions.fail(session, job_id, attempt, error, traceback.format_exc())
+        log.error("job %s failed: %s", job_id, error)
+        raise
+    beat.halt()
+    try:
+        beat.beat()  # the final progress
+    except Exception:  # noqa: BLE001 - finishing matters more than the last progress number
+        log.warning("final heartbeat failed", exc_info=True)
+    with db.write() as session:
+        transitions.finish(session, job_id, attempt, _json_safe(summary))
+    return {"job_id": job_id, "attempt": attempt, "status": "finished"}
+
+
+def _stopped(db: Database, settings: Settings, job_id: str, attempt: int, reason: str) -> dict[str, Any]:
+    if reason == "superseded":
+        log.warning("job %s attempt %s was superseded; stopping without writing", job_id, attempt)
+        return {"job_id": job_id, "attempt": attempt, "status": "superseded"}
+    if reason == "cancel":
+        with db.write() as session:
+            transitions.stop_cancelled(session, job_id, attempt)
+        return {"job_id": job_id, "attempt": attempt, "status": "cancelled"}
+    with db.write() as session:
+        delivery = transitions.requeue(session, job_id, attempt, reason="preempted (SIGTERM)", lost=False)
+    if delivery is not None:
+        try:
+            JobQueue.from_settings(settings).enqueue([delivery])
+        except Exception:  # noqa: BLE001 - the reaper redelivers a queued job Redis lost
+            log.warning("requeue of %s could not reach Redis; the reaper will redeliver it", job_id, exc_info=True)
+    return {"job_id": job_id, "attempt": attempt, "status": "requeued"}
+
+
+def _json_safe(value: Any) -> Any:
+    """The run summary as JSON: non-finite floats become None, unknown objects strings."""
+    import math
+
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    try:
+        f = float(value)
+        return f if math.isfinite(f) else None
+    except (TypeError, ValueError):
+        return str(value)

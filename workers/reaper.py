@@ -1,0 +1,92 @@
+"""Failure detection the service owns (RQ's takes 92 s to 13 min and does not retry).
+
+One sweep:
+
+1. a running job whose heartbeat is older than ``reaper_timeout_s`` is lost: it goes
+   back to queued with the next attempt (or fails after ``max_attempts`` losses) and a
+   new execution is enqueued; the next worker resumes it from its last checkpoint;
+2. a queued job whose RQ entry is gone (Redis flushed or restarted, an enqueue that
+   never reached it) is delivered again: Redis is never the only copy of anything.
+
+Every worker runs a reaper thread, and so does the API: sweeps are conditional
+UPDATEs, so concurrent reapers never double-enqueue.  Detection takes at most
+``reaper_timeout_s + reaper_interval_s`` (30 + 10 s by default).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+
+from service.queue import Delivery, JobQueue
+from service.settings import Settings
+from service.store import jobs as transitions
+from service.store.db import Database
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Sweep:
+    lost: list[str] = field(default_factory=list)
+    redelivered: list[str] = field(default_factory=list)
+    enqueued: int = 0
+
+
+def reap_once(db: Database, queue: JobQueue, settings: Settings) -> Sweep:
+    sweep = Sweep()
+    deliveries: list[Delivery] = []
+    with db.read() as session:
+        stale = transitions.stale_running(session, settings.reaper_timeout_s)
+    for job_id, attempt in stale:
+        with db.write() as session:
+            delivery = transitions.requeue(
+                session, job_id, attempt, reason=f"no heartbeat for {settings.reaper_timeout_s:g}s", lost=True
+            )
+        sweep.lost.append(job_id)
+        if delivery is not None:
+            deliveries.append(delivery)
+    with db.read() as session:
+        waiting = transitions.old_queued(session, settings.reaper_timeout_s)
+    if waiting:
+        for (job_id, attempt), alive in zip(waiting, queue.alive(waiting)):
+            if alive:
+                continue
+            with db.write() as session:
+                delivery = transitions.redeliver(session, job_id, attempt)
+            if delivery is not None:
+                sweep.redelivered.append(job_id)
+                deliveries.append(delivery)
+    if deliveries:
+        sweep.enqueued = queue.enqueue(deliveries)
+    if sweep.lost or sweep.redelivered:
+        log.warning("reaper: lost %s, redelivered %s", sweep.lost, sweep.redelivered)
+    return sweep
+
+
+class ReaperThread(threading.Thread):
+    """Sweeps every ``reaper_interval_s`` until stopped; errors are logged, never fatal."""
+
+    def __init__(self, settings: Settings, db: Database | None = None, queue: JobQueue | None = None) -> None:
+        super().__init__(name="casrl-reaper", daemon=True)
+        self.settings = settings
+        self.db = db
+        self.queue = queue
+        self._halt = threading.Event()
+        self.sweeps = 0
+
+    def run(self) -> None:
+        db = self.db or Database.from_url(self.settings.resolved_database_url)
+        queue = self.queue or JobQueue.from_settings(self.settings)
+        while not self._halt.wait(self.settings.reaper_interval_s):
+            try:
+                reap_once(db, queue, self.settings)
+                self.sweeps += 1
+            except Exception:  # noqa: BLE001 - a DB or Redis outage: try again next interval
+                log.warning("reaper sweep failed", exc_info=True)
+
+    def halt(self) -> None:
+        self._halt.set()
+        if self.is_alive():
+            self.join(timeout=10)
