@@ -46,8 +46,11 @@ def rq_job_id(job_id: str, attempt: int) -> str:
     return f"{job_id}-a{attempt}"
 
 
-def connect(url: str, timeout: float | None = 5.0) -> Redis:
-    return Redis.from_url(url, socket_connect_timeout=timeout, health_check_interval=30)
+def connect(url: str, timeout: float | None = 5.0, socket_timeout: float | None = None) -> Redis:
+    """``socket_timeout`` stays None for workers: RQ blocks on BLPOP for minutes."""
+    return Redis.from_url(
+        url, socket_connect_timeout=timeout, socket_timeout=socket_timeout, health_check_interval=30
+    )
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,7 @@ class JobQueue:
 
     @classmethod
     def from_settings(cls, settings: Settings) -> JobQueue:
-        return cls(connect(settings.redis_url), settings)
+        return cls(connect(settings.redis_url, socket_timeout=10.0), settings)
 
     def queue(self, name: str) -> Queue:
         q = self._queues.get(name)

@@ -299,18 +299,10 @@ def _short(exc: Exception) -> str:
 
 
 def _build_config(env: str, method: str, preset: str, overrides: dict[str, Any], episodes: int | None) -> Any:
-    from casrl.config import build_config
+    """The library's own config resolution (presets, method preset, overrides), as a job would."""
+    from casrl import RunSpec, resolve_config
 
-    method_preset = None
-    try:
-        from casrl import registry
-
-        getter = getattr(registry, "method_preset", None)
-        if getter is not None:
-            method_preset = getter(method)
-    except ImportError:
-        pass
-    return build_config(env, preset, method_preset, overrides, episodes)
+    return resolve_config(RunSpec(env=env, method=method, preset=preset, overrides=overrides, episodes=episodes))
 
 
 def grid_cells(env: str, grid: GridSpec) -> int | None:
@@ -327,10 +319,9 @@ def grid_cells(env: str, grid: GridSpec) -> int | None:
 
 def _space_size(env: str) -> int | None:
     try:
-        from casrl import registry
+        from casrl.registry import disturbance_space
 
-        space = registry.disturbance_space(env)  # type: ignore[attr-defined]
-        return len(space.names)
+        return len(disturbance_space(env).names)
     except (ImportError, AttributeError, KeyError, ValueError):
         return None
 

@@ -36,12 +36,7 @@ from workers.sink import DbMetricsSink
 
 log = logging.getLogger(__name__)
 
-try:  # the library's stop exception; a stand-in keeps the service importable without it
-    from casrl.run import RunStopped  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - only before the library defines it
-
-    class RunStopped(Exception):  # type: ignore[no-redef]
-        pass
+from casrl.run import RunStopped
 
 
 def load_runner(spec: str) -> Callable[..., dict[str, Any]]:
@@ -50,20 +45,10 @@ def load_runner(spec: str) -> Callable[..., dict[str, Any]]:
     return getattr(importlib.import_module(module), name or "run")
 
 
-def resolve_device(device: str) -> str:
-    """Resolved here, in the work-horse: the parent never touches CUDA."""
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def build_run_spec(run_spec: dict[str, Any], settings: Settings) -> Any:
     from casrl.spec import RunSpec
 
-    data = dict(run_spec)
-    data["device"] = resolve_device(data.get("device") or "cpu")
+    data = dict(run_spec)  # "auto" devices are resolved by the library, here in the horse
     if data.get("threads") is None:
         data["threads"] = settings.worker_threads
     return RunSpec(**data)

@@ -53,6 +53,7 @@ __all__ = [
     "UNSAFE_MARGIN",
     "FeedingEnv",
     "FeedingTask",
+    "ik_action",
     "scripted_action",
 ]
 
@@ -419,20 +420,21 @@ class FeedingTask(TaskSpec):
 FEED_OFFSET_FWD = 0.010
 FEED_OFFSET_DOWN = 0.008
 APPROACH_DISTANCE = 0.10  # the pre-feeding point, in front of the mouth
-APPROACH_TOLERANCE = 0.015  # lateral error below which the spoon goes in
+APPROACH_TOLERANCE = 0.025  # lateral error below which the spoon goes in
 CART_STEP = 0.02  # metres of spoon travel aimed for per control step
 
 
 def scripted_action(env: FeedingEnv, gain: float = 1.0, max_action: float = 0.6) -> np.ndarray:
     """A stateless feeding controller: IK to a point in front of the mouth, then in.
 
-    The target is set along the face's forward direction (levelled), so it follows a
-    moving head; the spoon is kept level and pointing at the face.  Each step aims
-    ``CART_STEP`` along the straight line to the target, solves pybullet's IK for it
-    and turns the joint error into a velocity action ``gain * dq / (dt * v_max)``.
+    Both targets lie along the face's forward direction (levelled), so they follow a
+    moving head; the spoon goes in once it is within ``APPROACH_TOLERANCE`` of the
+    approach line and is kept level, pointing at the face (:func:`ik_action`).  It
+    reads the simulator (mouth and head pose), so it is a test and documentation
+    tool, not an agent.
     """
     s, c = env.scene, env.client
-    head_pos, head_orn = c.getLinkState(s.human, fsc.HEAD_LINK)[:2]
+    head_orn = c.getLinkState(s.human, fsc.HEAD_LINK)[1]
     rot = np.asarray(c.getMatrixFromQuaternion(head_orn)).reshape(3, 3)
     fwd = rot @ np.array([-1.0, 0.0, 0.0])
     fwd[2] = 0.0
@@ -444,17 +446,38 @@ def scripted_action(env: FeedingEnv, gain: float = 1.0, max_action: float = 0.6)
     spoon, _ = s.spoon_pose()
     rel = spoon - feed
     lateral = rel - np.dot(rel, fwd) * fwd
-    target = feed if (np.linalg.norm(lateral) < APPROACH_TOLERANCE and np.dot(rel, fwd) > -0.01) else approach
-    step = target - spoon
-    n = np.linalg.norm(step)
-    if n > CART_STEP:
-        step *= CART_STEP / n
-    goal = spoon + step
-    # spoon axes: x = -fwd (into the face), z = up
-    x_axis = -fwd
+    going_in = np.linalg.norm(lateral) < APPROACH_TOLERANCE and np.dot(rel, fwd) > -0.01
+    return ik_action(env, feed if going_in else approach, -fwd, gain=gain, max_action=max_action)
+
+
+def ik_action(
+    env: FeedingEnv,
+    spoon_target: np.ndarray,
+    pointing: np.ndarray | None = None,
+    gain: float = 1.0,
+    max_action: float = 0.6,
+    cart_step: float = CART_STEP,
+) -> np.ndarray:
+    """Velocity action moving the spoon ``cart_step`` along a straight line to a target.
+
+    The spoon is kept level with its tip along ``pointing`` (horizontal; default
+    ``+x``, towards the patient).  pybullet's IK (from the current configuration, with
+    the home pose as the null-space rest pose) gives joint targets; the joint error
+    becomes ``gain * dq / (dt * v_max)``, clipped to ``max_action``.
+    """
+    s, c = env.scene, env.client
+    x_axis = np.array([1.0, 0.0, 0.0]) if pointing is None else np.asarray(pointing, dtype=np.float64)
+    x_axis = x_axis - np.array([0.0, 0.0, x_axis[2]])
+    x_axis /= max(float(np.linalg.norm(x_axis)), 1e-9)
     z_axis = np.array([0.0, 0.0, 1.0])
     y_axis = np.cross(z_axis, x_axis)
     spoon_orn = fsc._matrix_to_quat(np.stack([x_axis, y_axis, z_axis], axis=1))
+    spoon, _ = s.spoon_pose()
+    step = np.asarray(spoon_target, dtype=np.float64) - spoon
+    n = float(np.linalg.norm(step))
+    if n > cart_step:
+        step *= cart_step / n
+    goal = spoon + step
     inv_pos, inv_orn = c.invertTransform(*s.spoon_in_ee)
     ee_pos, ee_orn = c.multiplyTransforms(goal.tolist(), spoon_orn, inv_pos, inv_orn)
     q = np.array([js[0] for js in c.getJointStates(s.robot, list(range(fsc.N_ARM_JOINTS)))])

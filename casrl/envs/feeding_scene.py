@@ -98,7 +98,7 @@ __all__ = [
 ]
 
 # ---------------------------------------------------------------- geometry (metres)
-ROBOT_BASE = (0.0, 0.0, 0.55)  # the arm's base on top of a 0.55 m pedestal
+ROBOT_BASE = (0.55, 0.5, 0.55)  # the arm stands at the patient's right, on a 0.55 m pedestal
 PATIENT_X = 1.12  # chair centre; the patient faces -x
 SEAT_TOP = 0.47
 HIP_HEIGHT = 0.50  # the lean joint, just above the seat

@@ -67,6 +67,9 @@ def _mlp(sizes: Sequence[int]) -> nn.Sequential:
 
 # Largest |q| * max|k| for which the score shift below is used (see ``_attend``).
 _SHIFT_BOUND = 30.0
+# Cross-attention is done in row blocks so that no score tensor exceeds this many
+# entries (128 MB); the planner's 10,000 x 200 x 4 heads (8M) is a single block.
+_MAX_SCORES = 2**25
 
 
 def _attend(q: Tensor, k: Tensor, v: Tensor, key_mask: Tensor | None) -> Tensor:
@@ -249,7 +252,12 @@ class ANP(nn.Module):
     def _cross_attend(self, ctx: ANPContext, x_t: Tensor) -> Tensor:
         b, nt = x_t.shape[:2]
         q = self.w_q(self.query_mlp(x_t)).view(b, nt, self.heads, self.dk).transpose(1, 2)
-        att = _attend(q, ctx.keys, ctx.values, ctx.mask)
+        rows = max(1, _MAX_SCORES // (b * self.heads * ctx.keys.shape[2]))
+        if nt <= rows:
+            att = _attend(q, ctx.keys, ctx.values, ctx.mask)
+        else:
+            blocks = [_attend(q[:, :, i : i + rows], ctx.keys, ctx.values, ctx.mask) for i in range(0, nt, rows)]
+            att = torch.cat(blocks, dim=2)
         return self.w_o(att.transpose(1, 2).reshape(b, nt, self.det_dim))
 
     def decode(self, ctx: ANPContext, x_t: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
@@ -271,7 +279,7 @@ class ANP(nn.Module):
             return mean.view(b, nt, -1), sigma.view(b, nt, -1)
         if cb != b:
             raise ValueError(f"context batch {cb} does not match target batch {b}")
-        if ctx.empty:
+        if ctx.empty or nt == 0:
             r = x_t.new_zeros(b, nt, self.det_dim)
         else:
             r = self._cross_attend(ctx, x_t)

@@ -131,7 +131,7 @@ class GaussianEnsemble(nn.Module):
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                last = float(loss)
+                last = float(loss.detach())
                 steps += 1
                 if max_grad_steps is not None and steps >= max_grad_steps:
                     break

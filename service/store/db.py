@@ -116,13 +116,23 @@ class Database:
         return self.engine.dialect.name
 
 
+_MIGRATION_LOCK = 0x6361_7372_6C  # an arbitrary constant: "casrl"
+
+
 def migrate(engine: Engine, revision: str = "head") -> None:
-    """``alembic upgrade head`` programmatically, on the given engine's database."""
+    """``alembic upgrade head`` programmatically, on the given engine's database.
+
+    The API and every worker migrate at start-up, possibly at the same moment: the
+    upgrade runs under a lock (a PostgreSQL advisory lock, SQLite's write lock) so the
+    second one finds the schema current and does nothing.
+    """
     from alembic import command
     from alembic.config import Config
 
     cfg = Config()
     cfg.set_main_option("script_location", str(Path(__file__).resolve().parent.parent / "migrations"))
-    with engine.begin() as conn:
+    with engine.execution_options(sqlite_begin="IMMEDIATE").begin() as conn:
+        if conn.dialect.name == "postgresql":
+            conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_MIGRATION_LOCK})")
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, revision)

@@ -1,0 +1,83 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+At start-up it migrates the database (``alembic upgrade head``), makes sure the
+artifact store answers, and starts a reaper thread, so a deployment whose workers all
+died still has its lost jobs detected and re-enqueued.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from service.context import ServiceContext
+from service.routes import experiments, health, jobs
+from service.routes.experiments import SpecRejected
+from service.settings import Settings, get_settings
+from service.store.db import migrate
+
+log = logging.getLogger("casrl.service")
+
+
+def _message(errors: list[dict]) -> str:
+    """``seeds: Input should be greater than 0; ...``: every error names its field."""
+    parts = []
+    for err in errors:
+        loc = [str(p) for p in err.get("loc", ()) if p not in ("body",)]
+        parts.append(f"{'.'.join(loc) or 'body'}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts)
+
+
+def create_app(settings: Settings | None = None, *, reaper: bool | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    ctx = ServiceContext(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        migrate(ctx.db.engine)
+        if not settings.auth_enabled:
+            log.warning("no API key configured (CASRL_API_KEYS): writes are open, serving on 127.0.0.1 only")
+        thread = None
+        if reaper if reaper is not None else settings.api_reaper:
+            from workers.reaper import ReaperThread
+
+            thread = ReaperThread(settings, ctx.db, ctx.queue)
+            thread.start()
+        try:
+            yield
+        finally:
+            if thread is not None:
+                thread.halt()
+
+    app = FastAPI(
+        title="casrl experiment service",
+        version="0.1.0",
+        description=(
+            "Submit experiments (environments x methods x seeds) for the casrl library, follow their "
+            "jobs and read their metrics. Writes need an API key when CASRL_API_KEYS is set."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.ctx = ctx
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = jsonable_encoder(exc.errors())
+        return JSONResponse(status_code=422, content={"detail": errors, "message": _message(errors)})
+
+    @app.exception_handler(SpecRejected)
+    async def _rejected(request: Request, exc: SpecRejected) -> JSONResponse:
+        err = exc.error
+        detail = [{"loc": ["body", *err.field.split(".")], "msg": err.message, "type": "value_error"}]
+        return JSONResponse(status_code=422, content={"detail": detail, "message": f"{err.field}: {err.message}"})
+
+    app.include_router(experiments.router)
+    app.include_router(jobs.router)
+    app.include_router(health.router)
+    return app

@@ -1,0 +1,28 @@
+"""What a request handler needs, built once per process from the settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+from service.queue import JobQueue
+from service.settings import Settings
+from service.store.artifacts import ArtifactStore, open_store
+from service.store.db import Database
+
+
+@dataclass
+class ServiceContext:
+    settings: Settings
+
+    @cached_property
+    def db(self) -> Database:
+        return Database.from_url(self.settings.resolved_database_url)
+
+    @cached_property
+    def queue(self) -> JobQueue:
+        return JobQueue.from_settings(self.settings)
+
+    @cached_property
+    def artifacts(self) -> ArtifactStore:
+        return open_store(self.settings.resolved_artifact_url, self.settings.artifact_options)

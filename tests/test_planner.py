@@ -1,0 +1,124 @@
+"""The planner on problems whose answers are known."""
+
+import torch
+
+from casrl.envs.task import TaskSpec
+from casrl.planning.cem import CEM, CEMConfig
+from casrl.planning.mpc import MPCPlanner, PlannerConfig
+from casrl.planning.rollout import ParticleLayout, sample_trajectories
+
+GOAL = torch.tensor([1.0, 0.0])
+OBSTACLE, RADIUS = torch.tensor([0.5, 0.0]), 0.2
+
+
+class PointTask(TaskSpec):
+    """A point in the plane moving 0.1 * a per step toward a goal behind a round obstacle."""
+
+    name, obs_dim, act_dim, episode_steps, max_abs_reward = "point", 2, 2, 40, 2.0
+
+    @property
+    def action_low(self):
+        return -torch.ones(2)
+
+    @property
+    def action_high(self):
+        return torch.ones(2)
+
+    def reward(self, obs, act, next_obs):
+        return -torch.linalg.norm(next_obs - GOAL, dim=-1)
+
+    def unsafe(self, obs):
+        return torch.linalg.norm(obs - OBSTACLE, dim=-1) < RADIUS
+
+
+def exact_step(learned, prior, act):
+    nxt = learned + 0.1 * act
+    return nxt, (prior + 0.1 * act if prior is not None else None)
+
+
+def test_cem_finds_the_optimum_of_a_quadratic():
+    target = torch.tensor([[0.3, -0.5], [0.7, 0.1], [-0.2, 0.9]])
+    cem = CEM(CEMConfig(population=200, elites=20, iterations=8), -torch.ones(2), torch.ones(2), 3, torch.Generator().manual_seed(0))
+    best = cem.optimize(lambda s: -((s - target) ** 2).sum((-1, -2)))
+    assert torch.allclose(best, target, atol=0.08)
+
+
+def test_cem_samples_stay_in_bounds_when_variance_is_clipped():
+    seen = []
+    cem = CEM(CEMConfig(population=100, elites=10, iterations=3), -torch.ones(1), torch.ones(1), 4, torch.Generator().manual_seed(0))
+
+    def score(s):
+        seen.append(s)
+        return s.sum((-1, -2))  # pushes toward the upper bound
+
+    best = cem.optimize(score)
+    allx = torch.cat(seen)
+    assert allx.max() <= 1.0 and allx.min() >= -1.0
+    assert best.mean() > 0.5
+
+
+def _drive(constrained: bool) -> torch.Tensor:
+    task = PointTask()
+    cfg = PlannerConfig(horizon=15, particles=1, cvar_alpha=1.0, action_cost=0.0, dtype="float32",
+                        learned_constraint=constrained, prior_constraint=False)
+    planner = MPCPlanner(task, CEMConfig(population=300, elites=30, iterations=5), cfg,
+                         torch.Generator().manual_seed(0), members=1, device=torch.device("cpu"))
+    s = torch.tensor([0.0, 0.0])
+    path = [s]
+    for _ in range(30):
+        a = planner.plan(s, exact_step, with_prior=False)
+        s = s + 0.1 * a
+        path.append(s)
+    return torch.stack(path)
+
+
+def test_constrained_mpc_reaches_the_goal_around_the_unsafe_set():
+    path = _drive(constrained=True)
+    assert not PointTask().unsafe(path).any()
+    assert torch.linalg.norm(path[-1] - GOAL) < 0.15
+
+
+def test_unconstrained_mpc_cuts_through_the_unsafe_set():
+    # the same problem without the constraint term: the straight line crosses the obstacle
+    path = _drive(constrained=False)
+    assert PointTask().unsafe(path).any()
+
+
+def test_prior_constraint_alone_also_keeps_out():
+    task = PointTask()
+    cfg = PlannerConfig(horizon=15, particles=1, cvar_alpha=1.0, action_cost=0.0, dtype="float32",
+                        learned_constraint=False, prior_constraint=True)
+    planner = MPCPlanner(task, CEMConfig(population=300, elites=30, iterations=5), cfg,
+                         torch.Generator().manual_seed(0), members=1, device=torch.device("cpu"))
+    s = torch.zeros(2)
+    for _ in range(30):
+        s = s + 0.1 * planner.plan(s, exact_step, with_prior=True)
+        assert not task.unsafe(s)
+
+
+def _member_offset_step(layout: ParticleLayout):
+    """Member e adds e to the state: the final state reveals which members a particle used."""
+    offsets = torch.arange(layout.members, dtype=torch.float32).view(-1, 1, 1)
+
+    def step(learned, prior, act):
+        return learned + offsets, None
+
+    return step
+
+
+def test_ts_inf_keeps_one_member_per_particle_and_ts1_mixes():
+    layout = ParticleLayout(pop=3, particles=6, members=3)
+    actions = torch.zeros(3, 10, 2)
+    roll = sample_trajectories(torch.zeros(2), actions, PointTask(), _member_offset_step(layout), layout, False)
+    final = roll.final[..., 0]  # (pop, P): 10 * member
+    assert torch.all(torch.remainder(final, 10) == 0)
+    assert sorted(set((final[0] / 10).tolist())) == [0.0, 1.0, 2.0]  # every member used, 2 particles each
+    roll1 = sample_trajectories(torch.zeros(2), actions, PointTask(), _member_offset_step(layout), layout, False,
+                                shuffle_each_step=True, generator=torch.Generator().manual_seed(0))
+    assert not torch.all(torch.remainder(roll1.final[..., 0], 10) == 0)
+
+
+def test_layout_round_trip():
+    layout = ParticleLayout(pop=4, particles=6, members=2)
+    x = torch.randn(4, 6, 3)
+    assert torch.equal(layout.to_candidates(layout.to_members(x)), x)
