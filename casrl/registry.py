@@ -12,6 +12,10 @@ from typing import Any
 
 METHODS: dict[str, str] = {
     "casrl": "casrl.methods.casrl:CASRL",
+    "casrl-no-prior": "casrl.methods.casrl:CASRLNoPrior",
+    "casrl-no-pretrain": "casrl.methods.casrl:CASRLNoPretrain",
+    "casrl-no-prioritized": "casrl.methods.casrl:CASRLNoPrioritized",
+    "pets": "casrl.methods.pets:PETS",
 }
 
 

@@ -93,7 +93,7 @@ def test_attention_matches_softmax_definition():
     v = torch.randn(2, 4, 5, 2, generator=gen)
     mask = torch.tensor([[True, True, False, True, False], [False] * 5])
     for scale in (0.5, 40.0):  # 40: |q||k| beyond the shift bound -> max-shift branch
-        ref = torch.softmax((scale * q) @ k[:1, :, [0, 1, 3]].transpose(-1, -2), -1) @ v[:1, :, [0, 1, 3]]
+        ref = torch.softmax((scale * q[:1]) @ k[:1, :, [0, 1, 3]].transpose(-1, -2), -1) @ v[:1, :, [0, 1, 3]]
         out = _attend(scale * q, k, v, mask)
         torch.testing.assert_close(out[:1], ref, atol=1e-5, rtol=1e-5)
         assert torch.equal(out[1], torch.zeros_like(out[1]))  # no real key -> 0
@@ -180,9 +180,9 @@ def test_planner_shape_fp32_and_bf16():
         assert torch.isfinite(t).all()
     assert (sigma >= 0.1).all()
     torch.testing.assert_close(mean_f.reshape(1, 10_000, 4), mean, atol=1e-5, rtol=0)
-    # bf16 has ~3 significant digits; the outputs here are O(0.1-1).
-    assert float((mean16 - mean).abs().max()) < 0.05
-    assert float((sigma16 - sigma).abs().max()) < 0.05
+    # bf16 has ~3 significant digits; the outputs here are O(0.1-1), measured error ~2e-3.
+    assert float((mean16 - mean).abs().max()) < 0.02
+    assert float((sigma16 - sigma).abs().max()) < 0.02
 
 
 def test_sample_z_and_elbo():

@@ -106,7 +106,8 @@ def _reward_bound() -> float:
     the planning reward.)
     """
     shoulder = np.array(fsc.ROBOT_BASE) + np.array([0.0, 0.0, 0.36])
-    reach = 0.42 + 0.40 + 0.081 + fsc.SPOON_ORIGIN_IN_EE[2]
+    wrist_to_spoon = np.array(fsc.SPOON_ORIGIN_IN_EE) + np.array([0.0, 0.0, 0.081])
+    reach = 0.42 + 0.40 + float(np.linalg.norm(wrist_to_spoon))
     hip = np.array([fsc.PATIENT_X, 0.0, fsc.HIP_HEIGHT])
     neck = fsc.TORSO_HEIGHT + fsc.NECK_ABOVE_TORSO
     mouth_from_neck = np.linalg.norm(np.array(fsc.MOUTH_IN_HEAD) + np.array([0, 0, fsc.HEAD_ABOVE_NECK]))
@@ -196,6 +197,11 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._t
 
     @property
+    def food_in_spoon(self) -> int:
+        """Particles neither delivered nor spilled yet."""
+        return int(np.sum(self._status == 0))
+
+    @property
     def patient_speeds(self) -> np.ndarray:
         """The episode's joint speeds (rad/s) for ``[lean, yaw, pitch, roll]``."""
         return self._speeds.copy()
@@ -281,10 +287,10 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def render_view(
         self,
-        target: tuple[float, float, float] = (0.62, 0.0, 0.85),
-        distance: float = 1.75,
-        yaw: float = 25.0,
-        pitch: float = -18.0,
+        target: tuple[float, float, float] = (0.85, 0.2, 0.85),
+        distance: float = 2.1,
+        yaw: float = -40.0,
+        pitch: float = -12.0,
         size: tuple[int, int] | None = None,
     ) -> np.ndarray:
         """A frame from any camera (the default frames both the arm and the patient)."""
@@ -447,6 +453,8 @@ def scripted_action(env: FeedingEnv, gain: float = 1.0, max_action: float = 0.6)
     rel = spoon - feed
     lateral = rel - np.dot(rel, fwd) * fwd
     going_in = np.linalg.norm(lateral) < APPROACH_TOLERANCE and np.dot(rel, fwd) > -0.01
+    if env.food_in_spoon == 0:  # nothing left to give: back off and keep clear of the face
+        going_in = False
     return ik_action(env, feed if going_in else approach, -fwd, gain=gain, max_action=max_action)
 
 

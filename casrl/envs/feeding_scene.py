@@ -98,7 +98,7 @@ __all__ = [
 ]
 
 # ---------------------------------------------------------------- geometry (metres)
-ROBOT_BASE = (0.55, 0.5, 0.55)  # the arm stands at the patient's right, on a 0.55 m pedestal
+ROBOT_BASE = (0.695, 0.45, 0.70)  # at the patient's right, in front, on a 0.7 m pedestal
 PATIENT_X = 1.12  # chair centre; the patient faces -x
 SEAT_TOP = 0.47
 HIP_HEIGHT = 0.50  # the lean joint, just above the seat
@@ -121,11 +121,13 @@ TORSO_LINK = 0
 # arm
 EE_LINK = 6
 N_ARM_JOINTS = 7
-#: the handle starts at the flange, 4.5 cm beyond the last link's frame
-SPOON_ORIGIN_IN_EE = (0.0, 0.0, 0.20)
-#: spoon axes (columns) in the EE frame: x_spoon = z_ee, y_spoon = y_ee, z_spoon = -x_ee, so
-#: the spoon is level with the last joint at 0 whenever the arm is in its vertical plane
-SPOON_ROT_IN_EE = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+#: the spoon is held like a gripper holds it: the handle's end is pressed to the
+#: flange (4.5 cm beyond the last link's frame) and the handle runs perpendicular to
+#: the last link, so with the flange pointing down the spoon is level and the last
+#: joint sets its heading.
+SPOON_ORIGIN_IN_EE = (0.154, 0.0, 0.051)
+#: spoon axes (columns) in the EE frame: x_spoon = x_ee, y_spoon = -y_ee, z_spoon = -z_ee
+SPOON_ROT_IN_EE = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 SPOON_MASS = 0.05
 BOWL_HALF = (0.03, 0.025)  # inner half length (x) and half width (y) of the bowl floor
 RIM_HEIGHT = 0.012  # above the floor: higher than a particle's radius, so food cannot roll out
@@ -143,9 +145,10 @@ PARTICLE_IN_SPOON = tuple(
 #: a far corner of the floor where delivered food is parked (static, out of the way)
 PARK = (-1.5, -1.5, PARTICLE_RADIUS)
 
-#: the arm's home configuration: spoon level, pointing at the face, ~0.34 m in front of
-#: the mouth; found once with null-space IK (see ``home_configuration``)
-HOME_Q = (0.0, 0.178, 0.0, -1.926, 0.0, -0.533, 0.0)
+#: the arm's home configuration: spoon level, pointing at the face (+x), 0.30 m in
+#: front of and 1 cm below the mouth target, elbow up, every joint >= 0.3 rad from its
+#: limits; solved once offline by least squares on the forward kinematics
+HOME_Q = (0.634, -0.413, 0.768, 1.791, -0.324, -1.068, -1.623)
 
 _SKIN = (0.93, 0.76, 0.62, 1.0)
 _SHIRT = (0.25, 0.45, 0.75, 1.0)

@@ -123,6 +123,10 @@ class CASRL(ModelBasedMethod):
             return self.end_pretrain_episode(episode)
         if phase == "eval":
             return {}
+        if not self.h_trained and not self.replay.episodes:
+            # no pre-training: standardise g's inputs and targets by the first adaptive episode
+            x = self.model_input(episode.obs, episode.act)
+            self.h.in_norm.fit(x), self.h.out_norm.fit(episode.next_obs - episode.obs)
         self.replay.add(self._cache_xy(episode))
         return self.train_g(self.replay.episodes, self.cfg.anp.updates_per_episode)
 
@@ -164,3 +168,31 @@ class CASRL(ModelBasedMethod):
         self.g_opt.load_state_dict(state["g_opt"])
         self.replay.load_state_dict(state["replay"])
         self.g_ready = state["g_ready"]
+
+
+class CASRLNoPrior(CASRL):
+    """Ablation (the paper's fourth baseline): no prior safety constraint terms."""
+
+    name = "casrl-no-prior"
+    preset = {"all": {"planner": {"prior_constraint": False}}}
+
+
+class CASRLNoPrioritized(CASRL):
+    """Ablation (paper Fig. 7): uniform context/target sampling in ANP training."""
+
+    name = "casrl-no-prioritized"
+    preset = {"all": {"anp": {"prioritized": False}}}
+
+
+class CASRLNoPretrain(CASRL):
+    """Ablation (paper Fig. 6): no pre-training phase.
+
+    Without T_pre data there is no prior model to learn, so h becomes the
+    "nothing changes" model s' = s: g must then learn the whole state change from the
+    adaptive episodes, and the prior constraint degenerates to "the current state is
+    safe" (the prior rollout never moves), which the planner cannot violate by choice
+    of actions.  Its standardisation is fitted on the first adaptive episode.
+    """
+
+    name = "casrl-no-pretrain"
+    pretrains = False

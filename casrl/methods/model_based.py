@@ -46,6 +46,8 @@ class ModelBasedMethod(Method):
 
     def h_mean_next(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Ensemble-mean prediction of the next state (raw units)."""
+        if not self.h_trained:  # no prior knowledge: "nothing changes" (casrl-no-pretrain)
+            return obs.to(self.device)
         mean, _ = self.h.predict(self.model_input(obs, act).to(self.device))
         return obs.to(self.device) + mean.mean(0)
 
@@ -55,6 +57,8 @@ class ModelBasedMethod(Method):
         Returns the next states and the standardised inputs (CASRL's g reuses them).
         """
         xn = self.h.in_norm.normalize(self.model_input(states, acts))
+        if not self.h_trained:
+            return states, xn
         mean, logvar = self.h.forward_normalized(xn)
         eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
         delta = self.h.out_norm.denormalize(mean + torch.exp(0.5 * logvar) * eps)

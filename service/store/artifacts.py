@@ -86,7 +86,7 @@ class ArtifactStore:
 
     def check(self) -> None:
         """Raises if the store cannot be written and read back (the health check)."""
-        probe = ("_health", "probe")
+        probe = ("health", "probe")
         self.put_bytes(probe, b"ok")
         if self.get_bytes(probe) != b"ok":
             raise OSError("artifact store read back something else")

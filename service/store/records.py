@@ -33,8 +33,13 @@ def _insert_ignore(session: Session, table: Table, rows: Sequence[dict[str, Any]
         raise RuntimeError(f"unsupported database {dialect!r}")
     inserted = 0
     for start in range(0, len(rows), _CHUNK):
-        stmt = insert(table).values(list(rows[start : start + _CHUNK])).on_conflict_do_nothing(index_elements=keys)
-        inserted += max(session.execute(stmt).rowcount or 0, 0)
+        stmt = (
+            insert(table)
+            .values(list(rows[start : start + _CHUNK]))
+            .on_conflict_do_nothing(index_elements=keys)
+            .returning(table.c.id)  # rowcount is unreliable across drivers; RETURNING lists only new rows
+        )
+        inserted += len(session.execute(stmt).all())
     return inserted
 
 

@@ -1,0 +1,253 @@
+"""The ``casrl`` command: the library's ``train`` plus the service's commands.
+
+``serve``, ``worker``, ``submit``, ``status`` and ``up`` are the service's.  ``train``
+comes from ``casrl.cli`` and is mounted only when it can be asked for (``train`` itself,
+or help): the worker parent must start without importing more than it needs, and never
+initialises CUDA.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from service.settings import Settings
+
+app = typer.Typer(help="casrl: Context-Aware Safe RL, as a library and an experiment service", add_completion=False, no_args_is_help=True)
+console = Console(stderr=True)
+SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "up"}
+
+
+def _settings(**overrides: Any) -> Settings:
+    return Settings(**{k: v for k, v in overrides.items() if v is not None})
+
+
+def _logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="bind address (127.0.0.1 unless API keys are set)")] = None,
+    port: Annotated[int | None, typer.Option(help="port")] = None,
+) -> None:
+    """Run the HTTP API (uvicorn)."""
+    from service.server import serve as run_server
+
+    _logging()
+    run_server(_settings(), host, port)
+
+
+@app.command()
+def worker(
+    queues: Annotated[str | None, typer.Option(help="comma-separated logical queues, e.g. gpu,cpu")] = None,
+    burst: Annotated[bool, typer.Option(help="exit when the queues are empty")] = False,
+    threads: Annotated[int | None, typer.Option(help="torch threads per job when the spec sets none")] = None,
+    name: Annotated[str | None, typer.Option(help="worker name (default host.pid)")] = None,
+    reaper: Annotated[bool, typer.Option(help="run a reaper thread in this worker")] = True,
+    max_jobs: Annotated[int | None, typer.Option(help="exit after this many jobs")] = None,
+) -> None:
+    """Run an RQ worker for casrl jobs."""
+    from workers.worker import start_worker
+
+    _logging()
+    settings = _settings(worker_threads=threads)
+    qs = [q.strip() for q in queues.split(",") if q.strip()] if queues else None
+    start_worker(settings, qs, burst=burst, name=name, reaper=reaper, max_jobs=max_jobs)
+
+
+def _client(api_url: str | None, api_key: str | None) -> Any:
+    from service.client import ApiClient
+
+    settings = Settings()
+    return ApiClient(api_url or settings.api_url, api_key or settings.api_key)
+
+
+def _fmt(values: list[float]) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.3g}"
+    return f"{statistics.fmean(values):.3g} ± {statistics.stdev(values):.2g}"
+
+
+def summary_table(jobs: list[dict[str, Any]]) -> Table:
+    """Per (env, method): job outcomes and mean ± std across seeds of the run summaries."""
+    table = Table(title="summary (mean ± std across seeds)")
+    for col in ("env", "method", "jobs", "finished", "failed", "adapt return", "adapt violations", "eval return", "eval violations"):
+        table.add_column(col)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for job in jobs:
+        groups.setdefault((job["env"], job["method"]), []).append(job)
+    for (env, method), items in sorted(groups.items()):
+        summaries = [j.get("summary") or {} for j in items if j["status"] == "finished"]
+
+        def pick(phase: str, key: str) -> list[float]:
+            return [s.get(phase, {}).get(key) for s in summaries if isinstance(s.get(phase), dict)]
+
+        table.add_row(
+            env,
+            method,
+            str(len(items)),
+            str(sum(j["status"] == "finished" for j in items)),
+            str(sum(j["status"] == "failed" for j in items)),
+            _fmt(pick("adapt", "return")),
+            _fmt(pick("adapt", "violation_rate")),
+            _fmt(pick("eval", "return")),
+            _fmt(pick("eval", "violation_rate")),
+        )
+    return table
+
+
+def wait_for(client: Any, experiment_id: str, poll: float = 1.0, timeout: float | None = None) -> dict[str, Any]:
+    """Per-method progress bars until every job has ended; returns the final experiment."""
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn())
+    bars: dict[tuple[str, str], Any] = {}
+    start = time.monotonic()
+    with Progress(*columns, console=console) as progress:
+        while True:
+            exp = client.experiment(experiment_id)
+            for m in exp.get("methods") or []:
+                key = (m["env"], m["method"])
+                p = m["progress"]
+                if key not in bars:
+                    bars[key] = progress.add_task(f"{m['method']} on {m['env']}", total=1000, status="")
+                c = p["counts"]
+                status = f"{c['finished']}/{p['total']} done, {c['running']} running, {c['failed']} failed"
+                progress.update(bars[key], completed=int(1000 * p["fraction"]), status=status)
+            if exp["progress"]["status"] in ("finished", "failed", "cancelled"):
+                return exp
+            if timeout is not None and time.monotonic() - start > timeout:
+                raise TimeoutError(f"experiment {experiment_id} still {exp['progress']['status']} after {timeout}s")
+            time.sleep(poll)
+
+
+@app.command()
+def submit(
+    spec: Annotated[Path, typer.Argument(help="experiment spec (YAML)", exists=True, dir_okay=False)],
+    wait: Annotated[bool, typer.Option("--wait", help="follow progress and print a summary")] = False,
+    api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key (CASRL_API_KEY)")] = None,
+    idempotency_key: Annotated[str | None, typer.Option(help="resubmitting with the same key creates nothing new")] = None,
+    timeout: Annotated[float | None, typer.Option(help="give up waiting after this many seconds")] = None,
+) -> None:
+    """Submit an experiment; with --wait, show per-method progress and a summary table."""
+    import yaml
+    from pydantic import ValidationError
+
+    from service.client import ApiError
+    from service.spec import load_spec_file
+
+    try:
+        load_spec_file(spec)  # fail fast, before the network
+    except (ValidationError, ValueError) as exc:
+        console.print(f"[red]invalid spec {spec}:[/red] {exc}")
+        raise typer.Exit(2) from exc
+    client = _client(api_url, api_key)
+    try:
+        exp = client.submit(yaml.safe_load(spec.read_text()), idempotency_key)
+    except ApiError as exc:
+        console.print(f"[red]submission refused:[/red] {exc}")
+        raise typer.Exit(1) from exc
+    console.print(f"experiment [bold]{exp['id']}[/bold]: {exp['job_count']} jobs" + ("" if exp.get("created", True) else " (already submitted)"))
+    for w in exp.get("warnings") or []:
+        console.print(f"[yellow]warning:[/yellow] {w}")
+    print(exp["id"], flush=True)
+    if not wait:
+        return
+    final = wait_for(client, exp["id"], timeout=timeout)
+    jobs = client.jobs(exp["id"])
+    Console().print(summary_table(jobs))
+    base = client.http.base_url
+    console.print(f"status: {final['progress']['status']}")
+    console.print(f"results: {base}/experiments/{exp['id']}  (metrics per job: {base}/jobs/<id>/metrics)")
+    settings = Settings()
+    console.print(f"database: {settings.resolved_database_url}  artifacts: {settings.resolved_artifact_url}/jobs/")
+    if final["progress"]["status"] != "finished":
+        raise typer.Exit(1)
+
+
+@app.command()
+def status(
+    experiment_id: Annotated[str | None, typer.Argument(help="an experiment id; omit to list recent ones")] = None,
+    api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key (CASRL_API_KEY)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the raw JSON")] = False,
+) -> None:
+    """Show one experiment (per-method progress, jobs) or list recent experiments."""
+    client = _client(api_url, api_key)
+    out = Console()
+    if experiment_id is None:
+        page = client.experiments()
+        if as_json:
+            print(json.dumps(page))
+            return
+        table = Table(title=f"experiments ({page['total']})")
+        for col in ("id", "name", "created", "jobs", "status", "progress"):
+            table.add_column(col)
+        for e in page["items"]:
+            p = e["progress"]
+            table.add_row(e["id"], e["name"], e["created_at"][:19], str(e["job_count"]), p["status"], f"{p['fraction']:.0%}")
+        out.print(table)
+        return
+    exp = client.experiment(experiment_id)
+    jobs = client.jobs(experiment_id)
+    if as_json:
+        print(json.dumps({"experiment": exp, "jobs": jobs}))
+        return
+    p = exp["progress"]
+    out.print(f"[bold]{exp['id']}[/bold] {exp['name']}: {p['status']}, {p['fraction']:.0%} done, counts {p['counts']}")
+    table = Table()
+    for col in ("job", "env", "method", "seed", "status", "attempt", "episodes", "heartbeat", "error"):
+        table.add_column(col)
+    for j in jobs:
+        episodes = f"{j['episodes_done']}/{j['episodes_total']}" if j.get("episodes_total") else str(j["episodes_done"])
+        table.add_row(j["id"], j["env"], j["method"], str(j["seed"]), j["status"], str(j["attempt"]), episodes,
+                      (j.get("heartbeat_at") or "")[11:19], (j.get("error") or "")[:60])
+    out.print(table)
+    if any(j["status"] == "finished" for j in jobs):
+        out.print(summary_table(jobs))
+
+
+@app.command()
+def up(
+    workers: Annotated[int, typer.Option(min=0, max=64, help="worker processes")] = 1,
+    port: Annotated[int, typer.Option(help="API port")] = 8000,
+    data_dir: Annotated[Path | None, typer.Option(help="local state (default ./casrl-data)")] = None,
+) -> None:
+    """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
+    from service.stack import up as run_stack
+
+    _logging()
+    raise typer.Exit(run_stack(_settings(data_dir=data_dir), workers=workers, port=port))
+
+
+def _mount_library_commands() -> None:
+    try:
+        from casrl.cli import train
+    except ImportError:  # the library's CLI is optional for the service commands
+        return
+    app.command("train")(train)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    first = next((a for a in args if not a.startswith("-")), None)
+    if first not in SERVICE_COMMANDS:
+        _mount_library_commands()
+    app(args=args, prog_name="casrl")
+
+
+if __name__ == "__main__":
+    main()

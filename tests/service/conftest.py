@@ -1,0 +1,102 @@
+"""Real parts for the service tests: Redis db 13 (flushed per test), SQLite and PostgreSQL.
+
+PostgreSQL runs in a schema made for this test session and dropped at the end; each
+test truncates the tables, so tests never see each other's rows.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import redis
+from sqlalchemy import create_engine, text
+
+from service.settings import Settings
+from svc_helpers import make_settings
+from service.store import db as dbmod
+from service.store.db import Database, make_engine, migrate
+
+REDIS_URL = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/13")
+PG_BASE = os.environ.get("CASRL_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+TABLES = ("events", "metrics", "episodes", "jobs", "experiments")
+
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    client = redis.Redis.from_url(REDIS_URL)
+    try:
+        client.ping()
+    except redis.ConnectionError:
+        pytest.skip(f"no Redis at {REDIS_URL}")
+    client.flushdb()
+    yield REDIS_URL
+    client.flushdb()
+
+
+@pytest.fixture(scope="session")
+def pg_url() -> Iterator[str]:
+    schema = f"casrl_test_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(PG_BASE)
+    try:
+        with admin.begin() as conn:
+            conn.execute(text(f"CREATE SCHEMA {schema}"))
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"no PostgreSQL at {PG_BASE}: {exc}")
+    url = f"{PG_BASE}?options=-csearch_path%3D{schema}"
+    migrate(make_engine(url))
+    yield url
+    dbmod.dispose_all()
+    with admin.begin() as conn:
+        conn.execute(text(f"DROP SCHEMA {schema} CASCADE"))
+    admin.dispose()
+
+
+def _truncate(database: Database) -> None:
+    with database.write() as s:
+        if database.is_sqlite:
+            for t in TABLES:
+                s.execute(text(f"DELETE FROM {t}"))
+        else:
+            s.execute(text(f"TRUNCATE {', '.join(TABLES)} CASCADE"))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'casrl.db'}"
+        migrate(dbmod.get_engine(url))
+        return url
+    url = request.getfixturevalue("pg_url")
+    _truncate(Database.from_url(url))
+    return url
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> str:
+    url = f"sqlite:///{tmp_path / 'casrl.db'}"
+    migrate(dbmod.get_engine(url))
+    return url
+
+
+@pytest.fixture
+def database(db_url: str) -> Database:
+    return Database.from_url(db_url)
+
+
+@pytest.fixture
+def settings(tmp_path: Path, db_url: str, redis_url: str) -> Settings:
+    return make_settings(tmp_path, db_url, redis_url)
+
+

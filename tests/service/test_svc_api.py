@@ -1,0 +1,162 @@
+"""The HTTP API through FastAPI's TestClient (pure API behaviour; real Redis and DB)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from rq import Queue
+from rq.serializers import JSONSerializer
+
+from service.app import create_app
+from service.queue import connect
+from service.settings import Settings
+from service.store import jobs as t
+from service.store.records import write_records
+from svc_helpers import make_settings
+
+KEY = "s3cret-key"
+AUTH = {"Authorization": f"Bearer {KEY}"}
+SPEC = {"name": "api", "env": "cartpole", "methods": ["casrl"], "seeds": 3, "episodes": 2}
+
+
+@pytest.fixture
+def api_settings(tmp_path: Path, db_url: str, redis_url: str) -> Settings:
+    return make_settings(tmp_path, db_url, redis_url, api_keys=[KEY])
+
+
+@pytest.fixture
+def client(api_settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(api_settings)) as c:
+        yield c
+
+
+def test_submit_stores_and_enqueues(client: TestClient, api_settings: Settings) -> None:
+    r = client.post("/experiments", json=SPEC, headers=AUTH)
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["job_count"] == 3 and body["created"] is True
+    assert [(j["method"], j["seed"], j["status"]) for j in body["jobs"]] == [("casrl", s, "queued") for s in range(3)]
+    assert body["jobs"][0]["key"] == f"{body['id']}/cartpole/casrl/0"
+    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    assert sorted(q.job_ids) == sorted(f"{j['id']}-a1" for j in body["jobs"])
+    rq_job = q.fetch_job(body["jobs"][0]["id"] + "-a1")
+    assert rq_job.timeout == api_settings.job_timeout_s and rq_job.args == [body["jobs"][0]["id"], 1]
+
+
+def test_idempotency_key_returns_the_same_experiment(client: TestClient, api_settings: Settings) -> None:
+    h = {**AUTH, "Idempotency-Key": "abc-123"}
+    first = client.post("/experiments", json=SPEC, headers=h)
+    second = client.post("/experiments", json=SPEC, headers=h)
+    assert first.status_code == 201 and second.status_code == 200
+    assert second.json()["id"] == first.json()["id"] and second.json()["created"] is False
+    assert [j["id"] for j in second.json()["jobs"]] == [j["id"] for j in first.json()["jobs"]]
+    assert client.get("/experiments").json()["total"] == 1
+    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    assert q.count == 3  # nothing enqueued twice
+    conflict = client.post("/experiments", json={**SPEC, "seeds": 4}, headers=h)
+    assert conflict.status_code == 409
+
+
+def test_writes_need_a_key_reads_do_not(client: TestClient) -> None:
+    assert client.post("/experiments", json=SPEC).status_code == 401
+    assert client.post("/experiments", json=SPEC, headers={"Authorization": "Bearer wrong"}).status_code == 401
+    r = client.post("/experiments", json=SPEC, headers={"X-API-Key": KEY})
+    assert r.status_code == 201
+    exp_id, job_id = r.json()["id"], r.json()["jobs"][0]["id"]
+    for path in (f"/experiments/{exp_id}/cancel", f"/jobs/{job_id}/cancel", f"/jobs/{job_id}/retry"):
+        assert client.post(path).status_code == 401, path
+    assert client.get(f"/experiments/{exp_id}").status_code == 200
+    assert client.get(f"/jobs/{job_id}").status_code == 200
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [({"seeds": 0}, "seeds"), ({"env": "atari"}, "env"), ({"methods": ["zzz"]}, "methods.0.name"),
+     ({"overrides": {"cem.nope": 1}}, "overrides"), ({"extra": 1}, "extra")],
+)
+def test_bad_spec_is_422_naming_the_field(client: TestClient, change: dict, field: str) -> None:
+    r = client.post("/experiments", json={**SPEC, **change}, headers=AUTH)
+    assert r.status_code == 422
+    assert r.json()["message"].startswith(field), r.json()["message"]
+    assert any(".".join(map(str, d["loc"][1:])).startswith(field) for d in r.json()["detail"])
+
+
+def test_reads_progress_metrics_and_pagination(client: TestClient, api_settings: Settings) -> None:
+    ids = [client.post("/experiments", json={**SPEC, "name": f"e{i}"}, headers=AUTH).json() for i in range(3)]
+    page = client.get("/experiments", params={"limit": 2}).json()
+    assert page["total"] == 3 and [e["name"] for e in page["items"]] == ["e2", "e1"]
+    assert [e["name"] for e in client.get("/experiments", params={"limit": 2, "offset": 2}).json()["items"]] == ["e0"]
+    exp = ids[0]
+    job_id = exp["jobs"][0]["id"]
+    from service.store.db import Database
+
+    db = Database.from_url(api_settings.resolved_database_url)
+    with db.write() as s:
+        t.claim(s, job_id, 1, "w")
+        t.heartbeat(s, job_id, 1, {"episodes_done": 1, "episodes_total": 2, "current_phase": "adapt", "current_episode": 0})
+        write_records(s, exp["id"], job_id, [
+            {"phase": "adapt", "episode": e, "cell": None, "params": {}, "metrics": {"return": float(e), "steps": 10.0}}
+            for e in range(3)
+        ] + [{"phase": "eval", "episode": 0, "cell": "0-0-0", "params": {}, "metrics": {"return": 5.0}}])
+    detail = client.get(f"/experiments/{exp['id']}").json()
+    assert detail["progress"]["counts"]["running"] == 1 and detail["progress"]["status"] == "running"
+    assert detail["methods"][0]["method"] == "casrl" and detail["methods"][0]["progress"]["total"] == 3
+    job = client.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "running" and job["current_episode"] == 0 and job["heartbeat_at"]
+    assert job["checkpoint_uri"].endswith(f"jobs/{job_id}/checkpoints")
+    first = client.get(f"/jobs/{job_id}/metrics", params={"limit": 4}).json()
+    assert len(first["items"]) == 4 and first["next_cursor"] is not None
+    rest = client.get(f"/jobs/{job_id}/metrics", params={"limit": 4, "cursor": first["next_cursor"]}).json()
+    assert len(rest["items"]) == 3 and rest["next_cursor"] is None
+    evals = client.get(f"/jobs/{job_id}/metrics", params={"phase": "eval"}).json()["items"]
+    assert evals == [{"id": evals[0]["id"], "phase": "eval", "episode": 0, "cell": "0-0-0", "name": "return", "value": 5.0}]
+    assert client.get(f"/jobs/{job_id}/metrics", params={"phase": "warmup"}).status_code == 422
+    listing = client.get(f"/experiments/{exp['id']}/jobs", params={"status": "running"}).json()
+    assert listing["total"] == 1 and listing["items"][0]["id"] == job_id
+
+
+def test_cancel_and_retry(client: TestClient, api_settings: Settings) -> None:
+    exp = client.post("/experiments", json=SPEC, headers=AUTH).json()
+    j0 = exp["jobs"][0]["id"]
+    from service.store.db import Database
+
+    with Database.from_url(api_settings.resolved_database_url).write() as s:
+        t.claim(s, j0, 1, "w")
+    assert client.post(f"/jobs/{j0}/retry", headers=AUTH).status_code == 409  # running
+    r = client.post(f"/experiments/{exp['id']}/cancel", headers=AUTH).json()
+    assert r == {"id": exp["id"], "cancelled": 2, "stopping": 1}
+    assert client.get(f"/jobs/{j0}").json()["cancel_requested"] is True
+    j1 = exp["jobs"][1]["id"]
+    assert client.get(f"/jobs/{j1}").json()["status"] == "cancelled"
+    retried = client.post(f"/jobs/{j1}/retry", headers=AUTH)
+    assert retried.status_code == 200 and retried.json()["status"] == "queued" and retried.json()["attempt"] == 2
+    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    assert f"{j1}-a2" in q.job_ids
+
+
+def test_unknown_ids(client: TestClient) -> None:
+    assert client.get("/experiments/exp_0000000000000000").status_code == 404
+    assert client.get("/jobs/job_000000000000000000000000").status_code == 404
+    assert client.get("/jobs/..%2F..%2Fetc").status_code in (404, 422)
+    assert client.post("/jobs/job_000000000000000000000000/cancel", headers=AUTH).status_code == 404
+
+
+def test_health(client: TestClient) -> None:
+    r = client.get("/health")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["redis"]["ok"] and body["database"]["ok"] and body["store"]["ok"] and body["auth"] is True
+    assert body["workers"] == 0
+
+
+def test_health_reports_a_dead_redis(tmp_path: Path, sqlite_url: str) -> None:
+    settings = make_settings(tmp_path, sqlite_url, "redis://127.0.0.1:1/0")
+    with TestClient(create_app(settings)) as c:
+        r = c.get("/health")
+        assert r.status_code == 503 and r.json()["redis"]["ok"] is False and r.json()["database"]["ok"] is True
+        # the jobs are stored anyway; the reaper delivers them once Redis answers
+        sub = c.post("/experiments", json=SPEC)
+        assert sub.status_code == 201 and sub.json()["warnings"]

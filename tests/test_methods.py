@@ -1,0 +1,64 @@
+"""Every registered method: the same life cycle, the same metrics, exact resume."""
+
+import math
+
+import pytest
+
+from casrl import RunSpec, available_methods, run
+from casrl.checkpoint import MemoryCheckpointStore
+from casrl.sinks import METRIC_NAMES, TIMING_METRICS, ListSink
+
+TINY = {"env.episode_steps": 10, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 1}, "adapt_episodes": 3}
+
+
+def _numbers(records):
+    return [(r["phase"], r["episode"], r["cell"], {k: v for k, v in r["metrics"].items() if k not in TIMING_METRICS})
+            for r in records]
+
+
+def _assert_same(a, b):
+    assert [x[:3] for x in a] == [x[:3] for x in b]
+    for (_, _, _, ma), (_, _, _, mb) in zip(a, b):
+        assert ma.keys() == mb.keys()
+        for k in ma:
+            assert (math.isnan(ma[k]) and math.isnan(mb[k])) or ma[k] == mb[k], k
+
+
+@pytest.mark.parametrize("method", available_methods())
+def test_method_smoke_schema_and_exact_resume(method):
+    spec = RunSpec(env="cartpole", method=method, seed=1, preset="smoke", overrides=TINY)
+    sink, store = ListSink(), MemoryCheckpointStore()
+    run(spec, sink, store)
+    phases = {r["phase"] for r in sink.records}
+    assert {"adapt", "eval"} <= phases
+    for r in sink.records:
+        assert set(METRIC_NAMES) <= set(r["metrics"])
+        assert 0 <= r["metrics"]["violation_rate"] <= 1
+    assert len([r for r in sink.records if r["phase"] == "eval"]) == 2
+    # resume from the checkpoint after the first adaptive episode
+    first_adapt = next(i for i, r in enumerate(sink.records) if r["phase"] == "adapt")
+    k = first_adapt + 1
+    resumed = MemoryCheckpointStore()
+    resumed.blobs = {k: store.blobs[k]}
+    sink2 = ListSink()
+    run(spec, sink2, resumed)
+    _assert_same(_numbers(sink2.records), _numbers(sink.records[k:]))
+
+
+def test_ablations_change_what_they_claim():
+    from casrl.run import resolve_config
+
+    base = resolve_config(RunSpec(method="casrl"))
+    assert base.planner.prior_constraint and base.anp.prioritized
+    assert not resolve_config(RunSpec(method="casrl-no-prior")).planner.prior_constraint
+    assert not resolve_config(RunSpec(method="casrl-no-prioritized")).anp.prioritized
+    assert not resolve_config(RunSpec(method="pets")).planner.prior_constraint
+    from casrl.registry import method_class
+
+    assert method_class("casrl-no-pretrain").pretrains is False
+
+
+def test_no_pretrain_has_no_pretrain_phase():
+    sink = ListSink()
+    run(RunSpec(method="casrl-no-pretrain", preset="smoke", overrides=TINY), sink, MemoryCheckpointStore())
+    assert "pretrain" not in {r["phase"] for r in sink.records}
