@@ -15,10 +15,14 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from service.context import ServiceContext
 from service.routes import experiments, health, jobs
 from service.routes.experiments import SpecRejected
+from service.schemas import ErrorOut
 from service.settings import Settings, get_settings
 from service.store.db import migrate
 
@@ -63,6 +67,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
             "jobs and read their metrics. Writes need an API key when CASRL_API_KEYS is set."
         ),
         lifespan=lifespan,
+        responses={400: {"model": ErrorOut, "description": "malformed request (e.g. a body that is not JSON)"}},
     )
     app.state.ctx = ctx
 
@@ -76,6 +81,18 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
         err = exc.error
         detail = [{"loc": ["body", *err.field.split(".")], "msg": err.message, "type": "value_error"}]
         return JSONResponse(status_code=422, content={"detail": detail, "message": f"{err.field}: {err.message}"})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette lists only the first matching route's methods; list every one
+            methods: set[str] = set()
+            for route in app.router.routes:
+                if isinstance(route, APIRoute) and route.matches(request.scope)[0] != Match.NONE:
+                    methods |= route.methods or set()
+            headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail}, headers=headers)
 
     app.include_router(experiments.router)
     app.include_router(jobs.router)

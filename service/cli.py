@@ -194,7 +194,8 @@ def status(
             print(json.dumps(page))
             return
         table = Table(title=f"experiments ({page['total']})")
-        for col in ("id", "name", "created", "jobs", "status", "progress"):
+        table.add_column("id", no_wrap=True)
+        for col in ("name", "created", "jobs", "status", "progress"):
             table.add_column(col)
         for e in page["items"]:
             p = e["progress"]
@@ -209,7 +210,8 @@ def status(
     p = exp["progress"]
     out.print(f"[bold]{exp['id']}[/bold] {exp['name']}: {p['status']}, {p['fraction']:.0%} done, counts {p['counts']}")
     table = Table()
-    for col in ("job", "env", "method", "seed", "status", "attempt", "episodes", "heartbeat", "error"):
+    table.add_column("job", no_wrap=True)
+    for col in ("env", "method", "seed", "status", "attempt", "episodes", "heartbeat", "error"):
         table.add_column(col)
     for j in jobs:
         episodes = f"{j['episodes_done']}/{j['episodes_total']}" if j.get("episodes_total") else str(j["episodes_done"])

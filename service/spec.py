@@ -13,7 +13,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -39,6 +39,18 @@ def known_methods() -> list[str]:
     return sorted(available_methods())
 
 
+def _enum(names: Any) -> Any:
+    """Known names in the OpenAPI schema, looked up when the schema is generated."""
+
+    def extra(schema: dict[str, Any]) -> None:
+        schema["enum"] = names()
+
+    return extra
+
+
+EnvName = Annotated[str, Field(json_schema_extra=_enum(known_envs), max_length=64)]
+
+
 def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
     if len(value) > 200:
         raise ValueError("at most 200 override keys")
@@ -53,7 +65,9 @@ def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
 class MethodSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(..., description="method name, see casrl.available_methods()", max_length=64)
+    name: str = Field(
+        ..., description="method name, see casrl.available_methods()", max_length=64, json_schema_extra=_enum(known_methods)
+    )
     overrides: dict[str, Any] = Field(
         default_factory=dict, description="dotted config keys for this method only, over the experiment's"
     )
@@ -120,7 +134,7 @@ class ExperimentSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str = Field("experiment", min_length=1, max_length=200)
-    env: str | list[str] = Field(..., description="environment name(s), see casrl.available_envs()")
+    env: EnvName | list[EnvName] = Field(..., description="environment name(s), see casrl.available_envs()")
     methods: list[MethodSpec] = Field(..., min_length=1, max_length=32, description="names or {name, overrides}")
     seeds: int | list[int] = Field(1, description="a count (seeds 0..n-1) or an explicit list")
     episodes: int | None = Field(None, ge=1, le=100_000, description="adaptive episodes; None keeps the preset's")

@@ -249,8 +249,12 @@ def test_deterministic_under_a_seed(env):
     other = FeedingEnv()
     fresh = _rollout(other, 7, params)
     other.close()
+    rebuilt = FeedingEnv(rebuild_on_reset=True)  # the world built from scratch
+    reference = _rollout(rebuilt, 7, params)
+    rebuilt.close()
     np.testing.assert_array_equal(first, again)
     np.testing.assert_array_equal(first, fresh)
+    np.testing.assert_array_equal(first, reference)
     assert not np.array_equal(first[0], _rollout(env, 8, params, steps=0)[0])
 
 

@@ -129,10 +129,11 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
       (validated by ``FEEDING_SPACE``; missing names are 0).  A reset without params
       returns to the nominal patient, never keeps the last episode's.
 
-    Each instance owns a DIRECT pybullet client; the world is built once and every
-    reset restores a snapshot of it (``saveState``/``restoreState``), which keeps
-    episodes bit-for-bit reproducible under a seed and costs ~1 ms instead of the
-    ~40 ms of rebuilding.
+    Each instance owns a DIRECT pybullet client.  The world is built once and every
+    reset restores a snapshot of it (``saveState``/``restoreState``) after purging
+    Bullet's contact caches, which replays an episode bit-for-bit under a seed whatever
+    ran before, identical to rebuilding the world (``rebuild_on_reset=True``, the
+    reference the tests compare against) at ~0.2 ms per reset instead of ~30 ms.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -146,6 +147,7 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
         disturbance_scale: float = 1.0,
         init_noise: float = 0.02,
         render_size: tuple[int, int] = (240, 320),
+        rebuild_on_reset: bool = False,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None")
@@ -166,6 +168,7 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.disturbance_scale = float(disturbance_scale)
         self.init_noise = float(init_noise)
         self.render_size = (int(render_size[0]), int(render_size[1]))
+        self.rebuild_on_reset = bool(rebuild_on_reset)
         self.dt = CONTROL_DT
         self.physics_dt = CONTROL_DT / self.substeps
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
@@ -222,7 +225,12 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
         self._speeds = speeds
 
         c, s = self._client, self.scene
-        c.restoreState(self._snapshot)
+        if self.rebuild_on_reset:
+            self.scene = s = fsc.build_scene(c, self.physics_dt)
+        else:
+            s.purge_contacts()
+            c.restoreState(self._snapshot)
+            s.restore_bases()
         s.set_patient()
         q = np.asarray(fsc.HOME_Q) + self.np_random.normal(0.0, self.init_noise, size=fsc.N_ARM_JOINTS)
         s.set_arm(np.clip(q, s.arm_lower, s.arm_upper))

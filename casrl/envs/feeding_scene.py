@@ -97,6 +97,12 @@ __all__ = [
     "quiet_c_output",
 ]
 
+#: constraint-solver iterations per physics step (pybullet's default is 50).  Food
+#: resting in the spoon makes most of the solver's work; 20 iterations cut a physics
+#: step from ~112 us to ~68 us of CPU with the same weld error (2.9 mm worst case under
+#: full-speed random actions), head tracking (0.01 deg) and scripted-feeding outcome.
+SOLVER_ITERATIONS = 20
+
 # ---------------------------------------------------------------- geometry (metres)
 ROBOT_BASE = (0.695, 0.45, 0.70)  # at the patient's right, in front, on a 0.7 m pedestal
 PATIENT_X = 1.12  # chair centre; the patient faces -x
@@ -175,6 +181,8 @@ class Scene:
     arm_lower: np.ndarray
     arm_upper: np.ndarray
     arm_max_force: np.ndarray
+    #: the fixed bases' poses as pybullet reports them, for :meth:`restore_bases`
+    base_poses: dict[int, tuple[tuple, tuple]]
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         s = self.client.getLinkState(self.robot, EE_LINK, computeForwardKinematics=True)
@@ -205,6 +213,25 @@ class Scene:
             ppos, _ = c.multiplyTransforms(pos, orn, local, (0, 0, 0, 1))
             c.resetBasePositionAndOrientation(pid, ppos, (0, 0, 0, 1))
             c.resetBaseVelocity(pid, (0, 0, 0), (0, 0, 0))
+
+    def purge_contacts(self) -> None:
+        """Forget every cached contact, so an episode cannot inherit the last one's.
+
+        ``restoreState`` puts poses and velocities back but leaves Bullet's persistent
+        contact manifolds (and their warm-start impulses) from the previous episode in
+        place, which made replays drift by ~1e-4 depending on history.  Pulling every
+        movable body far apart and running collision detection destroys all pairs;
+        call :meth:`restore_bases` after restoring the snapshot.
+        """
+        c = self.client
+        for i, body in enumerate((self.robot, self.human, self.spoon, *self.particles)):
+            c.resetBasePositionAndOrientation(body, (100.0 + 10.0 * i, 100.0, 100.0), (0, 0, 0, 1))
+        c.performCollisionDetection()
+
+    def restore_bases(self) -> None:
+        """Put the fixed bases back (pybullet poses a base by its centre of mass)."""
+        for body, (pos, orn) in self.base_poses.items():
+            self.client.resetBasePositionAndOrientation(body, pos, orn)
 
     def set_patient(self, angles: Sequence[float] = (0.0, 0.0, 0.0, 0.0)) -> None:
         for j, a in enumerate(angles):
@@ -312,13 +339,13 @@ def build_scene(client: bullet_client.BulletClient, physics_dt: float) -> Scene:
     c.resetSimulation()
     c.setGravity(0.0, 0.0, -9.81)
     c.setTimeStep(physics_dt)
+    # sort broadphase pairs so the solver's order does not depend on the world's history
+    c.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS)
     c.setAdditionalSearchPath(pybullet_data.getDataPath())
 
-    floor_col = c.createCollisionShape(pb.GEOM_PLANE)
-    floor_vis = c.createVisualShape(
-        pb.GEOM_BOX, halfExtents=(2.0, 2.0, 0.005), visualFramePosition=(0, 0, -0.005),
-        rgbaColor=(0.82, 0.80, 0.76, 1.0),
-    )
+    # a finite slab, not an infinite plane: a plane overlaps every body forever, which
+    # would keep contact caches alive across resets (see ``Scene.purge_contacts``)
+    floor_col, floor_vis = _box(c, (2.0, 2.0, 0.05), (0.0, 0.0, -0.05), (0.82, 0.80, 0.76, 1.0))
     floor = c.createMultiBody(0.0, floor_col, floor_vis, (0.5, 0.0, 0.0))
     ped_col, ped_vis = _box(c, (0.12, 0.12, ROBOT_BASE[2] / 2), (0, 0, ROBOT_BASE[2] / 2), (0.3, 0.3, 0.3, 1))
     c.createMultiBody(0.0, ped_col, ped_vis, (ROBOT_BASE[0], ROBOT_BASE[1], 0.0))
@@ -360,6 +387,7 @@ def build_scene(client: bullet_client.BulletClient, physics_dt: float) -> Scene:
         floor=floor, spoon_in_ee=spoon_in_ee,
         arm_lower=np.array([i[8] for i in info]), arm_upper=np.array([i[9] for i in info]),
         arm_max_force=np.array([i[10] for i in info]),
+        base_poses={b: c.getBasePositionAndOrientation(b) for b in (robot, human)},
     )
     scene.set_patient()
     scene.set_arm(HOME_Q)

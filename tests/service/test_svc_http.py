@@ -1,0 +1,161 @@
+"""Through real sockets: uvicorn in a thread, the CLI as a subprocess, and ``casrl up``."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+import yaml
+
+from service.app import create_app
+from service.server import effective_host
+from service.settings import Settings
+from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until
+
+KEY = "k-http"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def server(tmp_path: Path, sqlite_url: str, redis_url: str) -> Iterator[tuple[str, Settings]]:
+    settings = make_settings(tmp_path, sqlite_url, redis_url, api_keys=[KEY])
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    wait_until(lambda: srv.started, timeout=20, what="uvicorn")
+    yield f"http://127.0.0.1:{port}", settings
+    srv.should_exit = True
+    thread.join(timeout=10)
+
+
+def test_binds_loopback_only_without_keys() -> None:
+    assert effective_host(Settings(api_keys=[]), "0.0.0.0") == "127.0.0.1"
+    assert effective_host(Settings(api_keys=["k"]), "0.0.0.0") == "0.0.0.0"
+    assert effective_host(Settings(api_keys=[]), "::1") == "::1"
+
+
+def test_submit_and_read_over_http(server: tuple[str, Settings]) -> None:
+    url, _ = server
+    spec = {"env": "cartpole", "methods": ["casrl"], "seeds": 2}
+    with httpx.Client(base_url=url) as http:
+        assert http.post("/experiments", json=spec).status_code == 401
+        r = http.post("/experiments", json=spec, headers={"Authorization": f"Bearer {KEY}", "Idempotency-Key": "x"})
+        assert r.status_code == 201
+        again = http.post("/experiments", json=spec, headers={"X-API-Key": KEY, "Idempotency-Key": "x"})
+        assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
+        assert http.get(f"/experiments/{r.json()['id']}").json()["progress"]["counts"]["queued"] == 2
+        assert http.get("/health").json()["status"] == "ok"
+        assert "/experiments" in http.get("/openapi.json").json()["paths"]
+
+
+def cli(*args: str, env: dict[str, str], timeout: float = 150) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(200)
+def test_cli_submit_wait_and_status(server: tuple[str, Settings], tmp_path: Path) -> None:
+    url, settings = server
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text(yaml.safe_dump({"name": "cli", "env": "cartpole", "methods": ["casrl"], "seeds": 2,
+                                         "episodes": 2, "overrides": TINY, "resources": {"threads": 1}}))
+    env = settings_env(settings, CASRL_API_URL=url, CASRL_API_KEY=KEY, COLUMNS="200")
+    worker = start_worker(settings)
+    try:
+        done = cli("submit", str(spec_file), "--wait", "--timeout", "120", env=env)
+    finally:
+        stop_process(worker)
+    assert done.returncode == 0, done.stderr[-3000:]
+    exp_id = done.stdout.split()[0]
+    assert exp_id.startswith("exp_")
+    assert "summary" in done.stdout and "casrl" in done.stdout and "2" in done.stdout
+    assert "results:" in done.stderr
+    status = cli("status", exp_id, env=env, timeout=60)
+    assert status.returncode == 0 and "finished" in status.stdout
+    listing = cli("status", env=env, timeout=60)
+    assert exp_id in listing.stdout
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("env: cartpole\nmethods: [casrl]\nseeds: 0\n")
+    refused = cli("submit", str(bad), env=env, timeout=60)
+    assert refused.returncode == 2 and "seeds" in refused.stderr
+
+
+def _children(pid: int) -> list[int]:
+    """Every descendant of ``pid`` (via /proc), so we can check none is left running."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+                parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    found, frontier = [], [pid]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parents.items() if pp == p]
+        found += kids
+        frontier += kids
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_casrl_up_runs_everything_and_ctrl_c_stops_it(tmp_path: Path) -> None:
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
+    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
+                "PYTHONPATH": str(ROOT)})
+    up = subprocess.Popen([sys.executable, "-m", "service.cli", "up", "--workers", "1", "--port", str(port)],
+                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        def healthy() -> bool:
+            try:
+                h = httpx.get(f"{url}/health", timeout=2).json()
+                return h["status"] == "ok" and h["workers"] >= 1
+            except (httpx.HTTPError, ValueError):
+                return False
+
+        wait_until(healthy, timeout=90, interval=0.3, what="casrl up to be healthy")
+        descendants = _children(up.pid)
+        assert len(descendants) >= 3  # embedded redis, API, worker (and maybe its horse)
+        spec = {"env": "cartpole", "methods": ["casrl"], "seeds": 1, "episodes": 2, "overrides": TINY}
+        exp = httpx.post(f"{url}/experiments", json=spec, timeout=30).json()
+        wait_until(lambda: httpx.get(f"{url}/experiments/{exp['id']}").json()["progress"]["status"] == "finished",
+                   timeout=120, interval=0.5, what="the job")
+        assert (tmp_path / "casrl-data" / "casrl.db").exists()
+        assert (tmp_path / "casrl-data" / "artifacts" / "jobs").is_dir()
+        up.send_signal(signal.SIGINT)  # Ctrl-C
+        assert up.wait(timeout=90) == 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+        out = up.stdout.read() if up.stdout else ""
+    time.sleep(0.5)
+    assert not [p for p in descendants if _alive(p)], out[-3000:]
+    assert "stopped" in out

@@ -1,0 +1,84 @@
+"""The reaper, in-process against real Redis and both databases."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+from rq import Queue
+from rq.serializers import JSONSerializer
+from sqlalchemy import update
+
+from service.queue import JobQueue, connect
+from service.settings import Settings
+from service.spec import ExperimentSpec
+from service.store import jobs as t
+from service.store import queries
+from service.store.db import Database
+from service.store.models import Job
+from service.store.types import utcnow
+from workers.reaper import ReaperThread, reap_once
+
+
+def setup(database: Database, settings: Settings, seeds: int = 2) -> list[str]:
+    spec = ExperimentSpec.model_validate({"env": "cartpole", "methods": ["casrl"], "seeds": seeds})
+    with database.write() as s:
+        created = t.create_experiment(s, spec, settings)
+    JobQueue.from_settings(settings).enqueue(created.deliveries)
+    return [d.job_id for d in created.deliveries]
+
+
+def age(database: Database, job_id: str, seconds: float, column: str = "heartbeat_at") -> None:
+    with database.write() as s:
+        s.execute(update(Job).where(Job.id == job_id).values({column: utcnow() - timedelta(seconds=seconds)}))
+
+
+def test_a_silent_running_job_is_requeued_once(database: Database, settings: Settings) -> None:
+    a, b = setup(database, settings)
+    with database.write() as s:
+        t.claim(s, a, 1, "dead-worker")
+        t.claim(s, b, 1, "live-worker")
+    age(database, a, settings.reaper_timeout_s + 1)
+    queue = JobQueue.from_settings(settings)
+    sweep = reap_once(database, queue, settings)
+    assert sweep.lost == [a] and sweep.enqueued == 1
+    assert reap_once(database, queue, settings).lost == []  # a second reaper finds nothing to do
+    with database.read() as s:
+        ja, jb = queries.get_job(s, a), queries.get_job(s, b)
+    assert (ja.status, ja.attempt, ja.lost_count, ja.worker) == ("queued", 2, 1, None)
+    assert (jb.status, jb.attempt) == ("running", 1)
+    q = Queue("cpu", connection=connect(settings.redis_url), serializer=JSONSerializer)
+    assert f"{a}-a2" in q.job_ids
+
+
+def test_jobs_lost_by_redis_are_redelivered_from_the_database(database: Database, settings: Settings) -> None:
+    a, b = setup(database, settings)
+    connect(settings.redis_url).flushdb()  # Redis restarted without persistence
+    age(database, a, settings.reaper_timeout_s + 1, "enqueued_at")
+    sweep = reap_once(database, JobQueue.from_settings(settings), settings)
+    assert sweep.redelivered == [a]  # b was enqueued too recently to judge
+    q = Queue("cpu", connection=connect(settings.redis_url), serializer=JSONSerializer)
+    assert q.job_ids == [f"{a}-a2"]
+    with database.read() as s:
+        assert queries.get_job(s, a).attempt == 2 and queries.get_job(s, a).status == "queued"
+
+
+def test_reaper_thread_sweeps_periodically(database: Database, settings: Settings) -> None:
+    [a] = setup(database, settings, seeds=1)
+    with database.write() as s:
+        t.claim(s, a, 1, "w")
+    age(database, a, settings.reaper_timeout_s + 1)
+    thread = ReaperThread(settings)
+    thread.start()
+    try:
+        import time
+
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            with database.read() as s:
+                if queries.get_job(s, a).status == "queued":
+                    break
+            time.sleep(0.1)
+    finally:
+        thread.halt()
+    with database.read() as s:
+        assert queries.get_job(s, a).attempt == 2
