@@ -16,6 +16,8 @@ METHODS: dict[str, str] = {
     "casrl-no-pretrain": "casrl.methods.casrl:CASRLNoPretrain",
     "casrl-no-prioritized": "casrl.methods.casrl:CASRLNoPrioritized",
     "pets": "casrl.methods.pets:PETS",
+    "maml": "casrl.methods.maml:MAML",
+    "pcpo": "casrl.methods.pcpo:PCPO",
 }
 
 

@@ -227,12 +227,37 @@ def up(
     workers: Annotated[int, typer.Option(min=0, max=64, help="worker processes")] = 1,
     port: Annotated[int, typer.Option(help="API port")] = 8000,
     data_dir: Annotated[Path | None, typer.Option(help="local state (default ./casrl-data)")] = None,
+    submit_spec: Annotated[
+        Path | None,
+        typer.Option("--submit", exists=True, dir_okay=False, help="submit this spec, wait for it, print a summary, stop"),
+    ] = None,
 ) -> None:
     """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
     from service.stack import up as run_stack
 
     _logging()
-    raise typer.Exit(run_stack(_settings(data_dir=data_dir), workers=workers, port=port))
+    then = None
+    if submit_spec is not None:
+        then = lambda api_url: _submit_and_wait(submit_spec, api_url)  # noqa: E731
+    raise typer.Exit(run_stack(_settings(data_dir=data_dir), workers=workers, port=port, then=then))
+
+
+def _submit_and_wait(spec: Path, api_url: str) -> int:
+    """``casrl up --submit``: the one-line demo from a fresh clone."""
+    import yaml
+
+    from service.client import ApiClient
+
+    client = ApiClient(api_url, Settings().api_key)
+    exp = client.submit(yaml.safe_load(spec.read_text()))
+    console.print(f"experiment [bold]{exp['id']}[/bold]: {exp['job_count']} jobs")
+    final = wait_for(client, exp["id"])
+    Console().print(summary_table(client.jobs(exp["id"])))
+    settings = Settings()
+    console.print(f"status: {final['progress']['status']}")
+    console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
+    console.print(f"metrics per job: {api_url}/jobs/<job id>/metrics (while the stack runs: casrl up)")
+    return 0 if final["progress"]["status"] == "finished" else 1
 
 
 def _mount_library_commands() -> None:

@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -162,14 +163,19 @@ class Stack:
         self.procs.clear()
 
 
-def up(settings: Settings, workers: int = 1, port: int = 8000) -> int:
+def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[str], int] | None = None) -> int:
+    """Runs the stack until Ctrl-C, or, with ``then``, until ``then(api_url)`` returns."""
     stack = Stack(settings, workers=workers, port=port)
+    code = 0
     try:
         stack.start()
         print(f"casrl up: API {stack.api_url}  workers {workers}  data {Path(settings.data_dir).resolve()}", flush=True)
-        print("Ctrl-C stops everything.", flush=True)
-        stack.wait()
+        if then is not None:
+            code = then(stack.api_url)
+        else:
+            print("Ctrl-C stops everything.", flush=True)
+            stack.wait()
     finally:
         stack.stop()
         print("casrl up: stopped", flush=True)
-    return 0
+    return code

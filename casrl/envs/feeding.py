@@ -133,7 +133,7 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
     reset restores a snapshot of it (``saveState``/``restoreState``) after purging
     Bullet's contact caches, which replays an episode bit-for-bit under a seed whatever
     ran before, identical to rebuilding the world (``rebuild_on_reset=True``, the
-    reference the tests compare against) at ~0.2 ms per reset instead of ~30 ms.
+    reference the tests compare against) at well under 1 ms per reset instead of 30-80 ms.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}

@@ -1,9 +1,14 @@
 """The feeding scene: a KUKA iiwa holding a spoon in front of a seated patient.
 
 Everything except the arm is built from primitives so the scene needs nothing beyond
-``pybullet_data``.  World frame: ``z`` up; the arm stands on a pedestal at the origin
-and the patient sits at ``x = PATIENT_X`` facing ``-x`` (towards the arm), so the head's
-neutral orientation is the identity and its Euler angles stay away from the +-pi wrap.
+``pybullet_data``.  World frame: ``z`` up; the patient sits at ``x = PATIENT_X, y = 0``
+facing ``-x``, so the head's neutral orientation is the identity and its Euler angles
+stay away from the +-pi wrap.  The arm stands on a pedestal in front of the patient and
+to their right (``ROBOT_BASE``), so bringing the spoon from its home pose to the mouth
+is a sideways sweep at mid-reach rather than a stretch along the arm's radius: the
+scripted controller still feeds a patient held leaning -20 to +30 degrees (``T_adapt``
+reaches +-20 degrees after 20 s), where an arm facing the patient head-on ran out of
+reach or of elbow range.
 
 The patient is ONE multibody so that one ``getContactPoints(bodyA=human)`` call sees
 every body part:
@@ -40,14 +45,18 @@ from dataclasses import dataclass
 import numpy as np
 
 
-_LIBC = ctypes.CDLL(None)
+try:
+    _LIBC: ctypes.CDLL | None = ctypes.CDLL(None)
+except OSError:  # no C library handle on this platform: nothing buffered to flush
+    _LIBC = None
 
 
 def _c_fflush() -> None:
-    try:
-        _LIBC.fflush(None)
-    except (AttributeError, OSError):
-        pass
+    if _LIBC is not None:
+        try:
+            _LIBC.fflush(None)
+        except (AttributeError, OSError):
+            pass
 
 
 @contextmanager
@@ -73,17 +82,17 @@ def quiet_c_output() -> Iterator[None]:
             os.dup2(devnull, fd)
         yield
     finally:
-        _c_fflush()  # C stdio buffers what it printed: drop that into /dev/null now
+        _c_fflush()  # C stdio buffers what it printed: drop that into the null device now
         for fd, keep in zip((1, 2), saved):
             os.dup2(keep, fd)
             os.close(keep)
         os.close(devnull)
 
 
-with quiet_c_output():
-    import pybullet as pb
-    import pybullet_data
-    from pybullet_utils import bullet_client
+with quiet_c_output():  # pybullet prints its build banner on import
+    import pybullet as pb  # noqa: E402
+    import pybullet_data  # noqa: E402
+    from pybullet_utils import bullet_client  # noqa: E402
 
 __all__ = [
     "HEAD_RADIUS",
@@ -149,9 +158,9 @@ PARTICLE_IN_SPOON = tuple(
     (dx, dy, PARTICLE_RADIUS) for dx in (-0.011, 0.011) for dy in (-0.011, 0.011)
 )
 #: a far corner of the floor where delivered food is parked (static, out of the way)
-PARK = (-1.5, -1.5, PARTICLE_RADIUS)
+PARK = (-1.0, -1.5, PARTICLE_RADIUS)
 
-#: the arm's home configuration: spoon level, pointing at the face (+x), 0.30 m in
+#: the arm's home configuration: spoon level, pointing at the face (+x), 0.295 m in
 #: front of and 1 cm below the mouth target, elbow up, every joint >= 0.3 rad from its
 #: limits; solved once offline by least squares on the forward kinematics
 HOME_Q = (0.634, -0.413, 0.768, 1.791, -0.324, -1.068, -1.623)

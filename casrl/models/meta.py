@@ -81,7 +81,9 @@ class MetaDynamics(nn.Module):
         g = grad(self.loss)(params, xn, yn, mask)
         return {k: params[k] - lr * g[k] for k in params}
 
-    def adapt_many(self, params: Params, xn: Tensor, yn: Tensor, mask: Tensor, lr: float, chunk: int | None = None) -> Params:
+    def adapt_many(
+        self, params: Params, xn: Tensor, yn: Tensor, mask: Tensor, lr: float, chunk: int | None = None
+    ) -> Params:
         """``(B, M, .)`` windows -> a batch of adapted parameter dicts (leading dim B)."""
         return vmap(lambda x, y, m: self.adapt(params, x, y, m, lr), chunk_size=chunk)(xn, yn, mask)
 
@@ -89,7 +91,9 @@ class MetaDynamics(nn.Module):
         """Row ``b`` of ``xn`` ``(B, ..., in)`` through the ``b``-th adapted copy."""
         return vmap(self.apply)(batched, xn)
 
-    def meta_loss(self, params: Params, xi: Tensor, yi: Tensor, xo: Tensor, yo: Tensor, lr: float) -> tuple[Tensor, Tensor]:
+    def meta_loss(
+        self, params: Params, xi: Tensor, yi: Tensor, xo: Tensor, yo: Tensor, lr: float
+    ) -> tuple[Tensor, Tensor]:
         """MAML objective over a meta-batch of ``(B, M, .)`` inner/outer windows.
 
         Returns the mean post-adaptation loss on the outer windows (the objective,
