@@ -128,7 +128,11 @@ def _serialize(state: dict[str, Any]) -> bytes:
 
 
 def resolve_config(spec: RunSpec) -> Config:
-    return build_config(spec.env, spec.preset, method_class(spec.method).preset, spec.overrides, spec.episodes)
+    """The full configuration of a run; raises ValueError/ValidationError on any bad key."""
+    cls = method_class(spec.method)
+    cfg = build_config(spec.env, spec.preset, cls.preset, spec.overrides, spec.episodes)
+    cls.validate_settings(cfg.method)
+    return cfg
 
 
 def run(

@@ -45,6 +45,21 @@ def test_method_smoke_schema_and_exact_resume(method):
     _assert_same(_numbers(sink2.records), _numbers(sink.records[k:]))
 
 
+FEEDING_TINY = {"env.episode_steps": 5, "eval.grid_size": 1, "adapt_episodes": 2,
+                "pretrain.random_episodes": 1, "pretrain.mpc_episodes": 1}
+
+
+@pytest.mark.parametrize("method", available_methods())
+def test_method_runs_on_the_feeding_robot(method):
+    sink = ListSink()
+    run(RunSpec(env="feeding", method=method, seed=0, preset="smoke", overrides=FEEDING_TINY), sink, MemoryCheckpointStore())
+    assert [r["phase"] for r in sink.records][-3:] == ["adapt", "adapt", "eval"]
+    for r in sink.records:
+        assert set(METRIC_NAMES) <= set(r["metrics"])
+        assert r["metrics"]["steps"] == 5
+    assert set(sink.records[-1]["params"]) == {"a_f", "a_theta", "a_phi", "a_psi"}
+
+
 def test_ablations_change_what_they_claim():
     from casrl.run import resolve_config
 

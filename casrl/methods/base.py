@@ -24,6 +24,16 @@ class Method(ABC):
     preset: ClassVar[dict[str, dict[str, Any]]] = {}
     #: False for methods with no pre-training phase (the run loop skips it)
     pretrains: ClassVar[bool] = True
+    #: pydantic model validating ``cfg.method`` (method-specific settings); None = must be empty
+    settings_model: ClassVar[type | None] = None
+
+    @classmethod
+    def validate_settings(cls, settings: dict[str, Any]) -> None:
+        """Fail at configuration time, not mid-job, on a misspelt method setting."""
+        if cls.settings_model is not None:
+            cls.settings_model.model_validate(settings)
+        elif settings:
+            raise ValueError(f"method {cls.name!r} takes no method.* settings, got {sorted(settings)}")
 
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         self.cfg, self.task, self.device, self.seed = cfg, task, device, seed

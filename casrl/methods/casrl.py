@@ -20,7 +20,7 @@ from casrl.envs.task import TaskSpec
 from casrl.methods.base import masked_mse
 from casrl.methods.model_based import ModelBasedMethod
 from casrl.models.anp import ANP, ANPContext
-from casrl.planning.rollout import StepFn
+from casrl.planning.rollout import JointStep, StepFn
 
 
 class CASRL(ModelBasedMethod):
@@ -90,25 +90,30 @@ class CASRL(ModelBasedMethod):
         return self.g.encode(x[None].to(self.device), y[None].to(self.device))
 
     def learned_step(self, ctx: ANPContext) -> StepFn:
-        """h + g: one h pass over learned and prior rows together, one g decode over learned rows."""
+        """h + g: one h pass over learned and prior rows together, one g decode over learned rows.
+
+        The h snapshot and g's decoder (context, z, weights in the compute dtype) are
+        built once here, for the ~100 steps of this control step.
+        """
         layout = self.planner.layout
         E, M = layout.members, layout.rows
         z = self.g.sample_z(ctx, E * M, generator=self.dev_gen)  # one z per particle, held over the horizon
         noise = self.cfg.anp.sample_noise
         std = self.h.out_norm.std
+        view = self.planning_view()
+        decode = self.g.planning_decoder(ctx, z, self.planner.compute_dtype)
 
-        def step(learned, prior, act):
-            both = learned if prior is None else torch.cat([learned, prior], 1)
-            acts = act if prior is None else torch.cat([act, act], 1)
-            nxt, xn = self.ensemble_step(both, acts)
-            mean, sigma = self.g.decode(ctx, xn[:, :M].reshape(1, E * M, -1), z)
-            resid = mean.float()
+        def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
+            nxt, xn = self.ensemble_step(both, act, view)
+            resid, sigma = decode(xn[:, :m].reshape(E * m, -1))
             if noise:
-                resid = resid + sigma.float() * torch.randn(resid.shape, generator=self.dev_gen, device=resid.device)
-            learned_next = nxt[:, :M] + resid.reshape(E, M, -1) * std
-            return learned_next, (nxt[:, M:] if prior is not None else None)
+                resid = resid + sigma * torch.randn(resid.shape, generator=self.dev_gen, device=resid.device)
+            if nxt is both:  # untrained h returns its input: do not write into the caller's state
+                nxt = both.clone()
+            nxt[:, :m] += resid.view(E, m, -1) * std
+            return nxt
 
-        return step
+        return JointStep(step)
 
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
         if phase == "pretrain":

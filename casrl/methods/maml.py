@@ -66,6 +66,7 @@ class MAMLConfig(BaseModel):
 
 
 class MAML(Method):
+    settings_model = MAMLConfig
     name = "maml"
     preset = {
         "all": {"planner": {"particles": 1}},

@@ -17,9 +17,9 @@ from casrl.buffer import Episode, EpisodicReplay
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import Method, masked_mse
-from casrl.models.ensemble import GaussianEnsemble
+from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
 from casrl.planning.mpc import MPCPlanner
-from casrl.planning.rollout import StepFn
+from casrl.planning.rollout import JointStep, StepFn
 
 
 class ModelBasedMethod(Method):
@@ -51,28 +51,36 @@ class ModelBasedMethod(Method):
         mean, _ = self.h.predict(self.model_input(obs, act).to(self.device))
         return obs.to(self.device) + mean.mean(0)
 
-    def ensemble_step(self, states: torch.Tensor, acts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def ensemble_step(
+        self, states: torch.Tensor, acts: torch.Tensor, view: PlanningEnsemble | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``s' = s + delta`` from every member's Gaussian for ``(E, N, .)`` rows.
 
         Returns the next states and the standardised inputs (CASRL's g reuses them).
+        ``view`` (a :meth:`GaussianEnsemble.planning_view` built once per control step)
+        runs the networks in the planner's compute dtype without per-op casts.
         """
         xn = self.h.in_norm.normalize(self.model_input(states, acts))
         if not self.h_trained:
             return states, xn
-        mean, logvar = self.h.forward_normalized(xn)
+        mean, logvar = (view or self.h.forward_normalized)(xn)
         eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
-        delta = self.h.out_norm.denormalize(mean + torch.exp(0.5 * logvar) * eps)
+        # mean + exp(logvar / 2) * eps, de-standardised; in place on the fresh logvar tensor
+        delta = logvar.mul(0.5).exp_().mul_(eps).add_(mean)
+        delta = delta.mul_(self.h.out_norm.std).add_(self.h.out_norm.mean)
         return states + delta, xn
 
-    def h_step(self) -> StepFn:
-        def step(learned, prior, act):
-            if prior is None:
-                return self.ensemble_step(learned, act)[0], None
-            M = learned.shape[1]
-            nxt, _ = self.ensemble_step(torch.cat([learned, prior], 1), torch.cat([act, act], 1))
-            return nxt[:, :M], nxt[:, M:]
+    def planning_view(self) -> PlanningEnsemble | None:
+        return self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
 
-        return step
+    def h_step(self) -> StepFn:
+        """The ensemble alone, on learned and prior rows together (:class:`JointStep`)."""
+        view = self.planning_view()
+
+        def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
+            return self.ensemble_step(both, act, view)[0]
+
+        return JointStep(step)
 
     # ---- acting -------------------------------------------------------------------
     def begin_episode(self, phase: str) -> None:

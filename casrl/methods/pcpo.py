@@ -83,6 +83,7 @@ def _flat(tensors: tuple[Tensor, ...]) -> Tensor:
 
 
 class PCPO(Method):
+    settings_model = PCPOConfig
     name = "pcpo"
     pretrains = False
     preset = {

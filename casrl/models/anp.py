@@ -35,7 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ANP", "ANPContext"]
+from casrl.models.ensemble import fused_linear_available, linear_act, split_last
+
+__all__ = ["ANP", "ANPContext", "PlanningDecoder"]
 
 _SIGMA_FLOOR = 0.1
 
@@ -287,6 +289,10 @@ class ANP(nn.Module):
         mean, raw = out.chunk(2, dim=-1)
         return mean, _SIGMA_FLOOR + (1 - _SIGMA_FLOOR) * F.softplus(raw)
 
+    def planning_decoder(self, ctx: ANPContext, z: Tensor, dtype: torch.dtype = torch.float32) -> PlanningDecoder:
+        """``decode`` against one fixed context and fixed per-row z, specialised for the planner."""
+        return PlanningDecoder(self, ctx, z, dtype)
+
     # ------------------------------------------------------------------ objectives
     def elbo_loss(
         self,
@@ -352,3 +358,136 @@ class ANP(nn.Module):
         y_rows = y_t[:, None].expand(-1, n_z, -1, -1).reshape(b, n_z * nt, -1).float()
         logp = torch.distributions.Normal(mean, sigma).log_prob(y_rows).sum(-1).view(b, n_z, nt)
         return torch.logsumexp(logp, dim=1) - math.log(n_z)
+
+
+# Row blocks of the planner's cross-attention hold about this many scores (1 MB of
+# float32), so the score block stays in a core's L2 between its three passes.
+_BLOCK_SCORES = 2**18
+
+
+def _linear_chain(seq: nn.Sequential) -> list[tuple[Tensor, Tensor | None, str]]:
+    """``Linear``/``ReLU`` Sequential -> ``(weight, bias, activation)`` per Linear."""
+    chain: list[tuple[Tensor, Tensor | None, str]] = []
+    for mod in seq:
+        if isinstance(mod, nn.Linear):
+            chain.append((mod.weight.detach(), None if mod.bias is None else mod.bias.detach(), "none"))
+        elif isinstance(mod, nn.ReLU):
+            w, b, _ = chain[-1]
+            chain[-1] = (w, b, "relu")
+        else:  # pragma: no cover - _mlp builds only Linear and ReLU
+            raise TypeError(f"unexpected module {mod!r}")
+    return chain
+
+
+class PlanningDecoder:
+    """:meth:`ANP.decode` for the planner: one context, one z per row, ~100 calls per control step.
+
+    Everything that depends only on the context or on z is done once here instead of
+    at every call: the per-head keys and values get the extra columns that fold the
+    softmax shift and denominator into the two attention matmuls, and the weights are
+    cast to the compute dtype once.  In bf16 the linear maps that only feed another
+    linear map are folded (``w_q`` into the query MLP's last layer, ``w_o`` into the
+    decoder's first), and each layer is one fused matmul + bias + ReLU kernel.  In
+    float32 the layers are the very ops of ``decode`` (``nn.Linear``, in-place ReLU).
+
+    The cross-attention runs per head in a (keys x rows) layout, in row blocks whose
+    score tile stays in cache between its matmul, exp and matmul passes; it is the
+    same shifted-exponent computation as ``_attend`` (exponents <= 0, padded keys
+    impossible here because the fast path is for unmasked contexts).  Contexts with a
+    batch or a mask fall back to :meth:`ANP.decode`.
+
+    ``__call__(x)`` takes the ``(N, x_dim)`` rows whose z were given and returns float32
+    ``(N, y_dim)`` mean and sigma.
+    """
+
+    def __init__(self, model: ANP, ctx: ANPContext, z: Tensor, dtype: torch.dtype) -> None:
+        self.model, self.ctx, self.dtype = model, ctx, dtype
+        if z.dim() == 3:
+            if z.shape[0] != 1:
+                raise ValueError("planning_decoder takes z for one batch of rows: (1, N, latent) or (N, latent)")
+            z = z[0]
+        self.rows = z.shape[0]
+        self.generic = ctx.batch_size != 1 or ctx.mask is not None
+        if self.generic:
+            self.z = z
+            return
+        device = z.device
+        fused = fused_linear_available(dtype, device)
+        fold = dtype != torch.float32
+        heads, dk = model.heads, model.dk
+        with torch.no_grad():
+            query = _linear_chain(model.query_mlp)
+            wq, bq = model.w_q.weight.detach(), model.w_q.bias.detach()
+            if fold:  # w_q(W x + b) = (Wq W) x + (Wq b + bq): one layer fewer
+                w, b, act = query[-1]
+                query[-1] = (wq @ w, wq @ b + bq if b is not None else bq, act)
+            else:
+                query.append((wq, bq, "none"))
+            dec = _linear_chain(model.decoder)
+            wo = model.w_o.weight.detach()
+            if fold:  # decoder L1 on [w_o att, z, x] = L1' on [att, z, x]
+                w, b, act = dec[0]
+                d = model.det_dim
+                dec[0] = (torch.cat([w[:, :d] @ wo, w[:, d:]], 1), b, act)
+                self.w_o = None
+            else:
+                self.w_o = wo
+            self.query = self._cast(query, fused)
+            self.dec = self._cast(dec, fused)
+            self.z = z.to(dtype)
+            if not ctx.empty:
+                k, v = ctx.keys[0].float(), ctx.values[0].float()  # (H, Nc, dk)
+                ones = k.new_ones(heads, k.shape[1], 1)
+                self.keys_aug = torch.cat([k, ones], -1).contiguous()  # (H, Nc, dk + 1)
+                self.values_aug_t = torch.cat([v, ones], -1).transpose(1, 2).contiguous()  # (H, dv + 1, Nc)
+                self.key_norm_max = k.norm(dim=-1).amax(-1)  # (H,)
+                self.block = max(1, _BLOCK_SCORES // (heads * k.shape[1]))
+
+    def _cast(self, chain, fused: bool) -> list[tuple[Tensor, Tensor | None, str, bool]]:
+        out = []
+        for w, b, act in chain:
+            bias = None if b is None else (b.float().contiguous() if fused else b.to(self.dtype))
+            out.append((w.to(self.dtype).contiguous(), bias, act, fused))
+        return out
+
+    @staticmethod
+    def _run(x: Tensor, chain) -> Tensor:
+        for w, b, act, fused in chain:
+            x = linear_act(x, w, b, act, fused)
+        return x
+
+    def _attend(self, q: Tensor) -> Tensor:
+        """Float32 ``(N, H * dk)`` queries -> ``(N, H * dv)`` attention outputs."""
+        model, n = self.model, q.shape[0]
+        heads, dk = model.heads, model.dk
+        qh = q.view(n, heads, dk)
+        c = qh.norm(dim=-1) * self.key_norm_max  # Cauchy-Schwarz bound per row and head
+        if float(c.max()) > _SHIFT_BOUND:  # rare: max-shifted softmax, as in _attend
+            att = _attend(qh.transpose(0, 1)[None], self.ctx.keys, self.ctx.values, None)[0]
+            return att.transpose(0, 1).reshape(n, -1)
+        qa = q.new_empty(heads, dk + 1, n)  # (H, dk + 1, N): [q ; -c] per head, rows along the last axis
+        qa[:, :dk] = qh.permute(1, 2, 0)
+        qa[:, dk] = c.t().neg()
+        outs = []
+        for i in range(0, n, self.block):
+            w = torch.bmm(self.keys_aug, qa[:, :, i : i + self.block]).exp_()  # (H, Nc, b), every exponent <= 0
+            outs.append(torch.bmm(self.values_aug_t, w))  # (H, dv + 1, b): numerators and the denominator
+        out = outs[0] if len(outs) == 1 else torch.cat(outs, 2)
+        att = out[:, :dk] / out[:, dk:].clamp_min(1e-30)  # (H, dv, N)
+        return att.permute(2, 0, 1).reshape(n, heads * dk)
+
+    @torch.no_grad()
+    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if x.shape[0] != self.rows:
+            raise ValueError(f"expected {self.rows} rows, got {x.shape[0]}")
+        if self.generic:
+            mean, sigma = self.model.decode(self.ctx, x[None], self.z[None])
+            return mean[0], sigma[0]
+        xd = x.to(self.dtype)
+        if self.ctx.empty:
+            att = x.new_zeros(x.shape[0], self.model.det_dim, dtype=self.dtype)
+        else:
+            att = self._attend(self._run(xd, self.query).float()).to(self.dtype)
+        r = att if self.w_o is None else F.linear(att, self.w_o)
+        mean, raw = split_last(self._run(torch.cat([r, self.z, xd], -1), self.dec), 2)
+        return mean, F.softplus(raw).mul_(1 - _SIGMA_FLOOR).add_(_SIGMA_FLOOR)

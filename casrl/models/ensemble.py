@@ -19,6 +19,46 @@ from torch import nn
 
 from casrl.models.normalizer import Normalizer
 
+_FUSED_ACT = {"relu": "relu", "silu": "swish", "none": "none"}
+
+
+def fused_linear_available(dtype: torch.dtype, device: torch.device) -> bool:
+    """oneDNN's matmul + bias + activation in one kernel, for bf16 on CPUs that support it.
+
+    In eager PyTorch a bf16 ``Linear`` followed by an activation costs two extra passes
+    over the output (bias, activation) that take as long as the AMX matmul itself; the
+    fused kernel applies both to the fp32 accumulator before the single bf16 rounding.
+    """
+    return (
+        device.type == "cpu"
+        and dtype == torch.bfloat16
+        and torch.backends.mkldnn.is_available()
+        and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+        and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    )
+
+
+def split_last(x: torch.Tensor, parts: int) -> torch.Tensor:
+    """``(..., parts * k)`` -> contiguous float32 ``(parts, ..., k)`` in one copy."""
+    k = x.shape[-1] // parts
+    view = x.view(*x.shape[:-1], parts, k).movedim(-2, 0)
+    return torch.empty(view.shape, dtype=torch.float32, device=x.device).copy_(view)
+
+
+def linear_act(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, act: str, fused: bool) -> torch.Tensor:
+    """``act(x @ weight.T + bias)`` for 2-D ``x``; ``act`` in relu / silu / none.
+
+    ``fused=False`` is exactly ``nn.Linear`` followed by the in-place activation.
+    """
+    if fused:
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, _FUSED_ACT[act], [], "")
+    y = F.linear(x, weight, bias)
+    if act == "relu":
+        y.relu_()
+    elif act == "silu":
+        F.silu(y, inplace=True)
+    return y
+
 
 class EnsembleLinear(nn.Module):
     def __init__(self, members: int, in_dim: int, out_dim: int) -> None:
@@ -82,6 +122,10 @@ class GaussianEnsemble(nn.Module):
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
+
+    def planning_view(self, dtype: torch.dtype = torch.float32) -> PlanningEnsemble:
+        """A frozen copy of the weights in ``dtype`` for the planner's hot path (see :class:`PlanningEnsemble`)."""
+        return PlanningEnsemble(self, dtype)
 
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw ``(E, N, in)`` (or ``(N, in)``, shared by all members) -> raw mean, variance."""
@@ -151,3 +195,69 @@ class GaussianEnsemble(nn.Module):
         nll = gaussian_nll(mean, logvar, yn.unsqueeze(0)).mean().item()
         mse = ((self.out_norm.denormalize(mean.mean(0)) - targets) ** 2).mean().item()
         return nll, mse
+
+
+class PlanningEnsemble:
+    """The ensemble's forward pass, specialised once per control step for ~100 planner calls.
+
+    Weights are cast to the compute dtype once (autocast would cast them again at every
+    call), activations stay in that dtype through the hidden layers, and only the
+    ``2 * out`` head outputs come back to float32 for the log-variance bounds.  In
+    float32 this is the very op sequence of :meth:`GaussianEnsemble.forward_normalized`
+    (``baddbmm`` + activation), so results are bit-identical; in bf16 on CPU each member
+    is one fused oneDNN matmul + bias + activation per layer.  The snapshot does not
+    follow later training: build a new one after the weights change.
+    """
+
+    def __init__(self, model: GaussianEnsemble, dtype: torch.dtype) -> None:
+        self.members, self.out_dim, self.dtype = model.members, model.out_dim, dtype
+        act_fn = model.act
+        self.act = {F.silu: "silu", F.relu: "relu"}.get(act_fn, None)  # type: ignore[arg-type]
+        self._act_fn = act_fn
+        device = model.head.weight.device
+        self.fused = fused_linear_available(dtype, device) and self.act is not None
+        layers = [*model.layers, model.head]
+        with torch.no_grad():
+            if self.fused:
+                # per member (out, in) weights; fp32 biases are added to the fp32 accumulator
+                self.per_member = [
+                    [(l.weight[e].t().contiguous().to(dtype), l.bias[e, 0].detach().float().contiguous()) for l in layers]
+                    for e in range(self.members)
+                ]
+            else:
+                self.stacked = [(l.weight.detach().to(dtype), l.bias.detach().to(dtype)) for l in layers]
+            self.max_logvar = model.max_logvar.detach().clone()
+            self.min_logvar = model.min_logvar.detach().clone()
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x``: ``(E, N, in)`` standardised (any float dtype) -> float32 standardised mean, log-variance."""
+        if self.fused:
+            outs = []
+            for layers, xe in zip(self.per_member, x.to(self.dtype).unbind(0)):
+                h = xe
+                for w, b in layers[:-1]:
+                    h = linear_act(h, w, b, self.act, True)  # type: ignore[arg-type]
+                outs.append(linear_act(h, *layers[-1], "none", True))
+            out = torch.stack(outs)
+        else:
+            h = x.to(self.dtype)
+            for w, b in self.stacked[:-1]:
+                h = torch.baddbmm(b, h, w)
+                if self.act == "silu":
+                    F.silu(h, inplace=True)
+                elif self.act == "relu":
+                    h.relu_()
+                else:
+                    h = self._act_fn(h)
+            w, b = self.stacked[-1]
+            out = torch.baddbmm(b, h, w)
+        return self.bound_logvar(out)
+
+    def bound_logvar(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # one copy into two contiguous halves: elementwise ops on (..., 4)-wide slices of
+        # an (..., 8) tensor run ~10x slower than on contiguous tensors
+        halves = split_last(out, 2)
+        mean, logvar = halves[0], halves[1]
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar

@@ -114,7 +114,9 @@ class MPCPlanner:
     def plan(self, obs: torch.Tensor, step: StepFn, with_prior: bool) -> torch.Tensor:
         """First action of the best sequence for the current state."""
         obs = obs.to(self.device, torch.float32)
-        with self.autocast():
+        # steps that cast their weights once themselves skip autocast (a cast per op per call)
+        own = getattr(step, "handles_dtype", False)
+        with contextlib.nullcontext() if own else self.autocast():
             seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior))
         return seq[0].clamp(self.low, self.high)
 

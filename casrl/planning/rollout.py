@@ -5,10 +5,16 @@ contiguous block of rows, so a step of an ``E``-member ensemble over every candi
 and particle is one ``baddbmm`` per layer, and the learned rollout (h + g) and the
 prior-only rollout (h alone) go through h together as one ``(E, 2M, in)`` batch.  The
 only Python loop is over horizon steps.
+
+A :class:`JointStep` goes further: the learned and prior rows live in one ``(E, 2M, D)``
+state tensor for the whole horizon (learned rows first in each member's block), and
+every step's actions for every row are laid out once per rollout, so a step costs no
+``cat`` of states or actions, and the unsafe test runs once over both halves.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -27,6 +33,31 @@ class StepFn(Protocol):
     def __call__(
         self, learned: torch.Tensor, prior: torch.Tensor | None, act: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor | None]: ...
+
+
+class JointStep:
+    """A step over learned and prior rows stacked in one tensor.
+
+    ``fn(both, act, m)``: ``both`` is ``(E, R, D)`` with the ``m`` learned rows of each
+    member first and, when a prior rollout runs, its ``m`` prior rows after them
+    (``R = 2m``); ``act`` is ``(E, R, A)``; returns the next ``(E, R, D)`` states.  The
+    step manages its own precision (``handles_dtype``), so the planner does not wrap it
+    in autocast.  Calling it like a plain :class:`StepFn` also works (with a ``cat``).
+    """
+
+    handles_dtype = True
+
+    def __init__(self, fn: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]) -> None:
+        self.fn = fn
+
+    def __call__(
+        self, learned: torch.Tensor, prior: torch.Tensor | None, act: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        m = learned.shape[1]
+        if prior is None:
+            return self.fn(learned, act, m), None
+        nxt = self.fn(torch.cat([learned, prior], 1), torch.cat([act, act], 1), m)
+        return nxt[:, :m], nxt[:, m:]
 
 
 @dataclass
@@ -82,6 +113,8 @@ def sample_trajectories(
     TS-1); without it each particle keeps its member for the whole horizon (TS-inf), which
     is also what holds CASRL's per-particle latent z fixed along a trajectory.
     """
+    if isinstance(step, JointStep):
+        return _sample_joint(obs0, actions, task, step, layout, with_prior, shuffle_each_step, generator)
     pop, horizon, _ = actions.shape
     E, M = layout.members, layout.rows
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
@@ -111,4 +144,54 @@ def sample_trajectories(
         unsafe=cand(unsafe),
         prior_unsafe=cand(prior_unsafe) if prior_unsafe is not None else None,
         final=layout.to_candidates(state),
+    )
+
+
+def _sample_joint(
+    obs0: torch.Tensor,
+    actions: torch.Tensor,
+    task: TaskSpec,
+    step: JointStep,
+    layout: ParticleLayout,
+    with_prior: bool,
+    shuffle_each_step: bool,
+    generator: torch.Generator | None,
+) -> Rollout:
+    """:func:`sample_trajectories` for a :class:`JointStep`: same draws, same order, same results."""
+    pop, horizon, A = actions.shape
+    E, M = layout.members, layout.rows
+    halves = 2 if with_prior else 1
+    R = halves * M
+    # every step's action for every row, learned rows then prior rows: one copy per rollout
+    acts = (
+        actions.transpose(0, 1)[:, None, None, :, None, :]
+        .expand(horizon, E, halves, pop, layout.per, A)
+        .reshape(horizon, E, R, A)
+    )
+    state = obs0.to(actions.dtype).expand(E, R, -1).contiguous()
+    rewards = torch.empty(horizon, E, M, device=actions.device)
+    unsafe = torch.empty(horizon, E, R, dtype=torch.bool, device=actions.device)
+
+    def shuffle(x: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+        return layout.to_members(layout.to_candidates(x)[:, perm])
+
+    for t in range(horizon):
+        act = acts[t]
+        if shuffle_each_step:
+            perm = torch.randperm(layout.particles, generator=generator, device=actions.device)
+            parts = [shuffle(state[:, :M], perm)] + ([shuffle(state[:, M:], perm)] if with_prior else [])
+            state = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
+        nxt = step.fn(state, act, M)
+        rewards[t] = task.reward(state[:, :M], act[:, :M], nxt[:, :M])
+        unsafe[t] = task.unsafe(nxt)
+        state = nxt
+
+    def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, P, H)
+        return layout.to_candidates(x.permute(1, 2, 0))
+
+    return Rollout(
+        rewards=cand(rewards),
+        unsafe=cand(unsafe[:, :, :M]),
+        prior_unsafe=cand(unsafe[:, :, M:]) if with_prior else None,
+        final=layout.to_candidates(state[:, :M]),
     )

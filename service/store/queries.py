@@ -7,6 +7,7 @@ call these functions with a session; none of them builds SQL of its own.
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -207,3 +208,75 @@ def episodes_for_experiment(
 
 def metric_count(session: Session, job_id: str) -> int:
     return int(session.scalar(select(func.count()).select_from(Metric).where(Metric.job_id == job_id)) or 0)
+
+
+# ----------------------------------------------------------------------------- results (aggregation, exports)
+def event_seq(session: Session, experiment_id: str) -> int | None:
+    """The experiment's last event number: everything up to it has committed."""
+    value = session.scalar(select(Experiment.event_seq).where(Experiment.id == experiment_id))
+    return None if value is None else int(value)
+
+
+@dataclass(frozen=True)
+class JobState:
+    """What the results views need to know about a job, without its traceback."""
+
+    id: str
+    env: str
+    method: str
+    seed: int
+    status: str
+    attempt: int
+    episodes_done: int
+    episodes_total: int | None
+    current_phase: str | None
+    current_episode: int | None
+    error: str | None
+    run_spec: dict[str, Any]
+
+
+def job_states(session: Session, experiment_id: str) -> list[JobState]:
+    """Every job of an experiment in (env, method, seed) order, in one lean query."""
+    rows = session.execute(
+        select(
+            Job.id, Job.env, Job.method, Job.seed, Job.status, Job.attempt, Job.episodes_done, Job.episodes_total,
+            Job.current_phase, Job.current_episode, Job.error, Job.run_spec,
+        )
+        .where(Job.experiment_id == experiment_id)
+        .order_by(Job.env, Job.method, Job.seed)
+    ).all()
+    return [
+        JobState(r[0], r[1], r[2], int(r[3]), r[4], int(r[5]), int(r[6] or 0), r[7], r[8], r[9], r[10], dict(r[11] or {}))
+        for r in rows
+    ]
+
+
+def metric_values(
+    session: Session, experiment_id: str, phase: str, name: str
+) -> list[tuple[str, int, str, float | None]]:
+    """``(job_id, episode, cell, value)`` of one metric in one phase, every job: one lean query."""
+    return [
+        (r[0], int(r[1]), r[2] or "", r[3])
+        for r in session.execute(
+            select(Metric.job_id, Metric.episode, Metric.cell, Metric.value)
+            .join(Job, Job.id == Metric.job_id)
+            .where(Job.experiment_id == experiment_id, Metric.phase == phase, Metric.name == name)
+        )
+    ]
+
+
+def iter_job_metrics(session: Session, job_id: str, batch: int = 5000) -> Iterator[list[tuple[str, int, str, str, float | None]]]:
+    """A job's ``(phase, episode, cell, name, value)`` rows in batches, never all at once.
+
+    Ordered like the unique key ``(job_id, phase, episode, cell, name)``, so both
+    databases walk that index instead of sorting; ``yield_per`` makes PostgreSQL use a
+    server-side cursor.
+    """
+    stmt = (
+        select(Metric.phase, Metric.episode, Metric.cell, Metric.name, Metric.value)
+        .where(Metric.job_id == job_id)
+        .order_by(Metric.phase, Metric.episode, Metric.cell, Metric.name)
+        .execution_options(yield_per=batch)
+    )
+    for part in session.execute(stmt).partitions(batch):
+        yield [(r[0], int(r[1]), r[2] or "", r[3], r[4]) for r in part]
