@@ -20,7 +20,7 @@ Conventions, stated once:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -172,10 +172,13 @@ def window_size(planned: int, fraction: float) -> int:
     return max(1, math.ceil(fraction * planned - 1e-9))
 
 
-def window_mean(values: dict[int, float | None], episodes: Sequence[int]) -> float | None:
-    """Mean of a seed's finite values on the given episodes; None if it has none there."""
-    xs = [values[e] for e in episodes if values.get(e) is not None and math.isfinite(values[e])]  # type: ignore[arg-type]
-    return float(np.mean(xs)) if xs else None
+def row_means(matrix: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """Each seed's mean over episodes ``[start, stop)`` it has a value for (NaN if none)."""
+    part = np.asarray(matrix, dtype=float)[:, max(0, start) : max(0, stop)]
+    ok = np.isfinite(part)
+    count = ok.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, np.where(ok, part, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan)
 
 
 # ----------------------------------------------------------------------------- grids

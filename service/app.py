@@ -16,11 +16,12 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from service.context import ServiceContext
-from service.routes import experiments, health, jobs
+from service.routes import dashboard, events, experiments, health, jobs, results
 from service.routes.experiments import SpecRejected
 from service.schemas import ErrorOut
 from service.settings import Settings, get_settings
@@ -97,4 +98,8 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
     app.include_router(experiments.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.include_router(results.router)
+    app.include_router(events.router)
+    app.include_router(dashboard.router)
+    app.mount("/dashboard", StaticFiles(directory=dashboard.DASHBOARD_DIR), name="dashboard")
     return app

@@ -34,6 +34,8 @@ def _settings(**overrides: Any) -> Settings:
 
 def _logging() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # one line per poll of the API drowns the progress bars
+    logging.getLogger("httpx").setLevel(logging.WARNING)
 
 
 @app.command()

@@ -1,0 +1,204 @@
+"""Paper-style figures from the results payloads of :mod:`service.analysis`.
+
+Curves with 95 % bands, one line per method (Fig. 4/6 of the paper); heatmaps over two
+disturbance parameters, side by side per method on one shared colour scale (Fig. 5);
+model error in the safe and the unsafe region (Fig. 7).  Figures are built with
+matplotlib's object API on the Agg canvas, never through pyplot: request threads
+render concurrently, and pyplot's global figure registry is not thread-safe.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+FORMATS = {"png": "image/png", "svg": "image/svg+xml"}
+_ORDER = ("casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo")
+_PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f")
+LABELS = {
+    "return": "episode return",
+    "violation_rate": "violation rate",
+    "violation_count": "violations per episode",
+    "mse_safe": "one-step MSE (safe)",
+    "mse_unsafe": "one-step MSE (unsafe)",
+    "planning_ms": "planning time per step (ms)",
+}
+_STYLE = {
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "svg.fonttype": "none",  # text stays text in SVG
+}
+
+
+def color(method: str) -> str:
+    """A method keeps its colour across every figure (CASRL red, as in the paper)."""
+    i = _ORDER.index(method) if method in _ORDER else len(_ORDER) + sum(map(ord, method))
+    return _PALETTE[i % len(_PALETTE)]
+
+
+def label(metric: str) -> str:
+    return LABELS.get(metric, metric.replace("_", " "))
+
+
+def _figure(width: float, height: float) -> Figure:
+    import matplotlib
+
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(width, height), dpi=150, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def render(fig: Figure, fmt: str) -> bytes:
+    if fmt not in FORMATS:
+        raise ValueError(f"figure format must be one of {sorted(FORMATS)}, got {fmt!r}")
+    import matplotlib
+
+    buf = io.BytesIO()
+    with matplotlib.rc_context(_STYLE):
+        fig.savefig(buf, format=fmt, metadata={"Software": None} if fmt == "png" else {"Date": None})
+    return buf.getvalue()
+
+
+def _empty(ax: Any, text: str = "no data yet") -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _arr(values: list[float | None]) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+# ----------------------------------------------------------------------------- curves
+def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | None = None) -> bytes:
+    """One panel per curves payload (e.g. return and violation rate), one line per method."""
+    import matplotlib
+
+    with matplotlib.rc_context(_STYLE):
+        fig = _figure(4.2 * max(1, len(panels)), 3.2)
+        axes = fig.subplots(1, max(1, len(panels)), squeeze=False)[0]
+        for ax, payload in zip(axes, panels):
+            drawn = False
+            for m in payload["methods"]:
+                x = np.array(m["episodes"], dtype=float)
+                mean = _arr(m["mean"])
+                if not np.isfinite(mean).any():
+                    continue
+                c = color(m["method"])
+                n_max = max(m["n"]) if m["n"] else 0
+                ax.plot(x, mean, color=c, lw=1.6, label=f"{m['label']} (n={n_max})")
+                lo, hi = _arr(m["ci_low"]), _arr(m["ci_high"])
+                ok = np.isfinite(lo) & np.isfinite(hi)
+                if ok.any():
+                    ax.fill_between(x, np.where(ok, lo, mean), np.where(ok, hi, mean), where=ok, color=c, alpha=0.2, lw=0)
+                drawn = True
+            if not drawn:
+                _empty(ax)
+            else:
+                ax.legend(frameon=False, loc="best")
+            phase = payload.get("phase", "adapt")
+            ax.set_xlabel("adaptive episode" if phase == "adapt" else f"{phase} episode")
+            ax.set_ylabel(label(payload["metric"]))
+            planned = payload.get("planned_episodes")
+            if planned:
+                ax.set_xlim(-0.5, planned - 0.5)
+        fig.suptitle(title or "mean across seeds, shaded: 95% Student-t interval")
+        return render(fig, fmt)
+
+
+# ----------------------------------------------------------------------------- heatmaps
+def _ticks(values: list[float]) -> list[str]:
+    return [f"{v:.3g}" for v in values]
+
+
+def heatmap_figure(payload: dict[str, Any], fmt: str = "png", title: str | None = None) -> bytes:
+    """Side by side per method, one colour scale (the payload's ``scale``) and one colour bar."""
+    import matplotlib
+
+    methods = payload["methods"]
+    with matplotlib.rc_context(_STYLE):
+        fig = _figure(3.0 * max(1, len(methods)) + 0.8, 3.2)
+        axes = fig.subplots(1, max(1, len(methods)), squeeze=False)[0]
+        lo, hi = payload["scale"]["min"], payload["scale"]["max"]
+        if lo is None or not methods:
+            _empty(axes[0])
+            fig.suptitle(title or f"{label(payload['metric'])} over the evaluation grid")
+            return render(fig, fmt)
+        if math.isclose(lo, hi):
+            lo, hi = lo - 0.5, hi + 0.5
+        cmap = matplotlib.colormaps["magma_r" if "violation" in payload["metric"] or "mse" in payload["metric"] else "viridis"].copy()
+        cmap.set_bad("0.85")
+        x, y = payload["x"], payload["y"]
+        image = None
+        for ax, m in zip(axes, methods):
+            grid = np.ma.masked_invalid(np.array([[np.nan if v is None else v for v in row] for row in m["mean"]], dtype=float))
+            image = ax.imshow(grid, origin="lower", cmap=cmap, vmin=lo, vmax=hi, aspect="auto", interpolation="nearest")
+            ny, nx = grid.shape
+            if nx * ny <= 64:
+                for (i, j), v in np.ndenumerate(grid.filled(np.nan)):
+                    if np.isfinite(v):
+                        frac = (v - lo) / (hi - lo)
+                        ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=7,
+                                color="white" if (frac > 0.6) == cmap.name.endswith("_r") else "black")
+            ax.set_xticks(range(nx), _ticks(x["values"]))
+            ax.set_yticks(range(ny), _ticks(y["values"]))
+            ax.set_xlabel(f"{x['name']} ({x['unit']})" if x.get("unit") else x["name"])
+            ax.set_ylabel(f"{y['name']} ({y['unit']})" if y.get("unit") else y["name"])
+            ax.set_title(f"{m['method']} (n={max((c for r in m['n'] for c in r), default=0)})", color=color(m["method"]))
+            ax.grid(False)
+        fig.colorbar(image, ax=list(axes), label=label(payload["metric"]), shrink=0.9)
+        fixed = ", ".join(f"{k}={v:.3g}" for k, v in (payload.get("fixed") or {}).items())
+        fig.suptitle(title or f"{label(payload['metric'])}, mean over seeds" + (f" ({fixed})" if fixed else ""))
+        return render(fig, fmt)
+
+
+# ----------------------------------------------------------------------------- model error
+def model_error_figure(payload: dict[str, Any], fmt: str = "png", title: str | None = None) -> bytes:
+    """Per phase: bars of safe / unsafe one-step MSE per method, with 95% intervals."""
+    import matplotlib
+
+    phases = [p for p in ("pretrain", "adapt", "eval") if any(p in m["phases"] for m in payload["methods"])]
+    with matplotlib.rc_context(_STYLE):
+        fig = _figure(4.0 * max(1, len(phases)), 3.2)
+        axes = fig.subplots(1, max(1, len(phases)), squeeze=False)[0]
+        if not phases:
+            _empty(axes[0], "no model error recorded yet")
+        methods = [m for m in payload["methods"] if m["phases"]]
+        positive = []
+        for ax, phase in zip(axes, phases):
+            xs = np.arange(len(methods))
+            for k, (name, hatch) in enumerate((("mse_safe", ""), ("mse_unsafe", "//"))):
+                means, errs = [], [[], []]
+                for m in methods:
+                    s = m["phases"].get(phase, {}).get(name) or {}
+                    mean = s.get("mean")
+                    means.append(np.nan if mean is None else mean)
+                    lo, hi = s.get("ci_low"), s.get("ci_high")
+                    errs[0].append(0.0 if lo is None or mean is None else max(0.0, mean - max(lo, 0.0)))
+                    errs[1].append(0.0 if hi is None or mean is None else hi - mean)
+                positive += [v for v in means if np.isfinite(v) and v > 0]
+                ax.bar(xs + (k - 0.5) * 0.38, means, 0.38, yerr=errs, capsize=2,
+                       color=[color(m["method"]) for m in methods], alpha=1.0 if k == 0 else 0.55,
+                       hatch=hatch, edgecolor="black", linewidth=0.4, label="safe" if k == 0 else "unsafe")
+            ax.set_xticks(xs, [m["method"] for m in methods], rotation=20)
+            ax.set_title(f"{phase} episodes")
+            ax.set_ylabel("one-step MSE")
+            ax.legend(frameon=False)
+            ax.grid(axis="x", visible=False)
+        if positive and max(positive) / min(positive) > 30:
+            for ax in axes[: len(phases)]:
+                ax.set_yscale("log")
+        fig.suptitle(title or "model error in the safe and the unsafe region (mean over seeds, 95% interval)")
+        return render(fig, fmt)

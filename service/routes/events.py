@@ -1,0 +1,117 @@
+"""Live progress: the experiment's event log as server-sent events.
+
+Each event's SSE ``id`` is its per-experiment ``seq``.  ``seq`` is gap-free and commits
+in order (see :mod:`service.store.events`), so a client that reconnects with
+``Last-Event-ID: <seq>`` (browsers do this by themselves) gets exactly the events it
+missed, none twice.  The log lives in the database, so the stream is a poll of
+``events_after``: any API process serves any client, with no broker in between.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request
+from sse_starlette import EventSourceResponse, ServerSentEvent
+from starlette.concurrency import run_in_threadpool
+
+from service.context import ServiceContext
+from service.routes.deps import EXPERIMENT_ID, ctx
+from service.schemas import ErrorOut
+from service.store import queries
+from service.store.events import events_after
+from service.store.models import TERMINAL_STATUSES
+
+router = APIRouter(prefix="/experiments", tags=["live"])
+
+ExpId = Annotated[str, Path(pattern=EXPERIMENT_ID, description="an experiment id")]
+POLL_S = 0.5
+PAGE = 200
+PING_S = 15
+RETRY_MS = 2000
+
+
+def _event_data(ev: Any) -> str:
+    return json.dumps(
+        {
+            "seq": ev.seq,
+            "kind": ev.kind,
+            "job_id": ev.job_id,
+            "payload": ev.payload,
+            "created_at": ev.created_at.isoformat() if ev.created_at else None,
+        },
+        separators=(",", ":"),
+    )
+
+
+def _start(last_event_id: str | None, after: int) -> int:
+    """``Last-Event-ID`` (a reconnect) wins over ``?after=`` (the first connection)."""
+    if last_event_id is None or not last_event_id.strip():
+        return after
+    try:
+        value = int(last_event_id.strip())
+    except ValueError as exc:
+        raise HTTPException(400, f"Last-Event-ID must be an event seq (an integer), got {last_event_id!r}") from exc
+    if value < 0:
+        raise HTTPException(400, "Last-Event-ID must be >= 0")
+    return value
+
+
+@router.get(
+    "/{experiment_id}/events",
+    responses={
+        200: {"content": {"text/event-stream": {}}, "description": "an SSE stream; event ids are seq"},
+        400: {"model": ErrorOut},
+        404: {"model": ErrorOut},
+    },
+    response_class=EventSourceResponse,
+)
+async def stream_events(
+    experiment_id: ExpId,
+    request: Request,
+    c: ServiceContext = Depends(ctx),
+    after: Annotated[int, Query(ge=0, le=2**62, description="start after this seq (0: from the beginning)")] = 0,
+    until: Annotated[
+        str | None, Query(pattern="^done$", description="'done': send a final 'done' event and close once every job has ended")
+    ] = None,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=32)] = None,
+) -> EventSourceResponse:
+    """Job status changes (``job.status``), per-episode metrics (``metrics``) and ``experiment.created``, in seq order."""
+    start = _start(last_event_id, after)
+
+    def exists() -> bool:
+        with c.db.read() as session:
+            return queries.get_experiment(session, experiment_id) is not None
+
+    if not await run_in_threadpool(exists):
+        raise HTTPException(404, f"no experiment {experiment_id}")
+
+    def fetch(since: int) -> tuple[list[Any], str | None]:
+        with c.db.read() as session:
+            # the status first: a final transition commits with its event, so every event
+            # of an ended experiment is visible to the read that follows
+            status = queries.experiment_progress(session, experiment_id).status if until else None
+            return events_after(session, experiment_id, since, limit=PAGE), status
+
+    async def generate() -> AsyncIterator[ServerSentEvent]:
+        last = start
+        yield ServerSentEvent(comment=f"experiment {experiment_id} after seq {last}", retry=RETRY_MS)
+        while True:
+            events, status = await run_in_threadpool(fetch, last)
+            for ev in events:
+                last = ev.seq
+                yield ServerSentEvent(data=_event_data(ev), event=ev.kind, id=str(ev.seq))
+            if len(events) == PAGE:
+                continue
+            if until and status in TERMINAL_STATUSES:
+                # events of the final transition commit with it, so none can follow: close
+                yield ServerSentEvent(data=json.dumps({"status": status, "seq": last}), event="done")
+                return
+            if await request.is_disconnected():
+                return
+            await asyncio.sleep(POLL_S)
+
+    return EventSourceResponse(generate(), ping=PING_S, headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})

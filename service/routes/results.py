@@ -1,0 +1,218 @@
+"""Results of an experiment: aggregated curves, heatmaps, model error, summary, figures, exports.
+
+All reads, all open.  The numbers come from :mod:`service.analysis` over the
+process's :class:`~service.metric_cache.MetricCache`, so they follow running jobs.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
+from fastapi.responses import StreamingResponse
+
+from service import analysis, exports, figures
+from service.context import ServiceContext
+from service.metric_cache import MetricCache
+from service.routes.deps import EXPERIMENT_ID, ctx
+from service.schemas import ErrorOut
+from service.store import queries
+from service.store.models import PHASES
+
+router = APIRouter(prefix="/experiments", tags=["results"])
+
+ExpId = Annotated[str, Path(pattern=EXPERIMENT_ID, description="an experiment id")]
+_NAME = r"^[A-Za-z0-9_.:-]{1,64}$"
+MetricQ = Annotated[str, Query(pattern=_NAME, description="metric name, e.g. return, violation_rate, mse_safe")]
+PhaseQ = Annotated[str, Query(pattern="^(" + "|".join(PHASES) + ")$")]
+EnvQ = Annotated[str | None, Query(pattern=_NAME, description="only this environment")]
+MethodQ = Annotated[str | None, Query(pattern=_NAME, description="only this method")]
+IncludeQ = Annotated[
+    str,
+    Query(pattern="^(all|finished)$", description="all: running, failed and cancelled jobs contribute what they wrote"),
+]
+FigFmt = Annotated[str, Path(pattern="^(png|svg)$")]
+ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+_cache_lock = threading.Lock()
+
+
+def metric_cache(request: Request) -> MetricCache:
+    """One cache per app (so per process), made on first use."""
+    state = request.app.state
+    with _cache_lock:
+        cache = getattr(state, "metric_cache", None)
+        if cache is None:
+            cache = state.metric_cache = MetricCache()
+    return cache
+
+
+def _run(c: ServiceContext, fn: Callable[..., dict[str, Any]], cache: MetricCache, experiment_id: str, **kw: Any) -> dict[str, Any]:
+    try:
+        with c.db.read() as session:
+            return fn(session, cache, experiment_id, **kw)
+    except analysis.NotFound as exc:
+        raise HTTPException(404, f"no experiment {experiment_id}") from exc
+    except analysis.ResultError as exc:
+        raise HTTPException(422, str(exc)) from exc
+
+
+def _figure(data: bytes, fmt: str, name: str) -> Response:
+    return Response(
+        data,
+        media_type=figures.FORMATS[fmt],
+        headers={"Content-Disposition": f'inline; filename="{name}.{fmt}"', "Cache-Control": "no-store"},
+    )
+
+
+# ----------------------------------------------------------------------------- curves
+@router.get("/{experiment_id}/curves", responses=ERRORS)
+def get_curves(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    metric: MetricQ = "return",
+    phase: PhaseQ = "adapt",
+    env: EnvQ = None,
+    method: MethodQ = None,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """Per method on a common episode axis: n (seeds with a value), mean, std and a 95% Student-t band.
+
+    Seeds that have not reached an episode (running jobs) or never will (failed,
+    cancelled) are left out of that episode's statistics; ``n``, ``jobs`` and ``notes``
+    report who contributed what.
+    """
+    return _run(c, analysis.curves, cache, experiment_id, metric=metric, phase=phase, env=env, method=method, include=include)
+
+
+@router.get("/{experiment_id}/curves.{fmt}", responses=ERRORS, response_class=Response)
+def get_curves_figure(
+    experiment_id: ExpId,
+    fmt: FigFmt,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    metric: Annotated[str, Query(pattern=r"^[A-Za-z0-9_.:,-]{1,300}$", description="one or more, comma-separated")] = "return,violation_rate",
+    phase: PhaseQ = "adapt",
+    env: EnvQ = None,
+    include: IncludeQ = "all",
+) -> Response:
+    """Curves with 95% bands, one panel per metric and one line per method (PNG or SVG)."""
+    names = [m for m in metric.split(",") if m][:6]
+    panels = [_run(c, analysis.curves, cache, experiment_id, metric=m, phase=phase, env=env, include=include) for m in names]
+    return _figure(figures.curves_figure(panels, fmt), fmt, f"{experiment_id}-curves")
+
+
+# ----------------------------------------------------------------------------- heatmap
+def _heatmap(c: ServiceContext, cache: MetricCache, experiment_id: str, **kw: Any) -> dict[str, Any]:
+    try:
+        kw["at"] = analysis.parse_at(kw.get("at"))
+    except analysis.ResultError as exc:
+        raise HTTPException(422, str(exc)) from exc
+    return _run(c, analysis.heatmap, cache, experiment_id, **kw)
+
+
+AxisQ = Annotated[str | None, Query(pattern=_NAME, description="a disturbance parameter (default: the first two varied)")]
+AtQ = Annotated[
+    str | None,
+    Query(max_length=500, description="values of the other parameters, e.g. 'c_m=0.6,a_psi=0'; default: nearest to nominal"),
+]
+
+
+@router.get("/{experiment_id}/heatmap", responses=ERRORS)
+def get_heatmap(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    metric: MetricQ = "return",
+    method: MethodQ = None,
+    env: EnvQ = None,
+    x: AxisQ = None,
+    y: AxisQ = None,
+    at: AtQ = None,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """The evaluation grid on axes (x, y), other parameters held at ``at``: per method and cell, mean over seeds and counts."""
+    return _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include)
+
+
+@router.get("/{experiment_id}/heatmap.{fmt}", responses=ERRORS, response_class=Response)
+def get_heatmap_figure(
+    experiment_id: ExpId,
+    fmt: FigFmt,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    metric: MetricQ = "return",
+    method: MethodQ = None,
+    env: EnvQ = None,
+    x: AxisQ = None,
+    y: AxisQ = None,
+    at: AtQ = None,
+    include: IncludeQ = "all",
+) -> Response:
+    """Heatmaps side by side per method on one shared colour scale (PNG or SVG)."""
+    payload = _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include)
+    return _figure(figures.heatmap_figure(payload, fmt), fmt, f"{experiment_id}-heatmap")
+
+
+# ----------------------------------------------------------------------------- model error, summary
+@router.get("/{experiment_id}/model-error", responses=ERRORS)
+def get_model_error(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    env: EnvQ = None,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """One-step MSE in the safe (``mse_safe``) and unsafe (``mse_unsafe``) region, per method and phase."""
+    return _run(c, analysis.model_error, cache, experiment_id, env=env, include=include)
+
+
+@router.get("/{experiment_id}/model-error.{fmt}", responses=ERRORS, response_class=Response)
+def get_model_error_figure(
+    experiment_id: ExpId,
+    fmt: FigFmt,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    env: EnvQ = None,
+    include: IncludeQ = "all",
+) -> Response:
+    """Bars of safe / unsafe model error per method and phase, with 95% intervals (PNG or SVG)."""
+    payload = _run(c, analysis.model_error, cache, experiment_id, env=env, include=include)
+    return _figure(figures.model_error_figure(payload, fmt), fmt, f"{experiment_id}-model-error")
+
+
+@router.get("/{experiment_id}/summary", responses=ERRORS)
+def get_summary(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    env: EnvQ = None,
+    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = analysis.DEFAULT_WINDOW,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI."""
+    return _run(c, analysis.summary, cache, experiment_id, env=env, window=window, include=include)
+
+
+# ----------------------------------------------------------------------------- exports
+@router.get(
+    "/{experiment_id}/metrics.{fmt}",
+    responses={**ERRORS, 200: {"content": {t: {} for t in exports.FORMATS.values()}, "description": "every metric row"}},
+    response_class=StreamingResponse,
+)
+def export_metrics(
+    experiment_id: ExpId,
+    fmt: Annotated[str, Path(pattern="^(csv|parquet|jsonl)$")],
+    c: ServiceContext = Depends(ctx),
+) -> StreamingResponse:
+    """Every metric row of every job (columns job_id, env, method, seed, phase, episode, cell, name, value), streamed."""
+    with c.db.read() as session:
+        if queries.get_experiment(session, experiment_id) is None:
+            raise HTTPException(404, f"no experiment {experiment_id}")
+    return StreamingResponse(
+        exports.stream(c.db, experiment_id, fmt),
+        media_type=exports.FORMATS[fmt],
+        headers={"Content-Disposition": f'attachment; filename="{experiment_id}-metrics.{fmt}"'},
+    )
