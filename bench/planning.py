@@ -6,6 +6,12 @@ does not depend on the weights).  In the same run a plain matmul measures the ma
 attainable GFLOP/s, so the printed ratio survives drift on shared machines.
 
     python bench/planning.py [--threads 1 2] [--dtype auto float32 bfloat16] [--steps 10]
+
+Besides wall-clock ms it reports the process CPU ms per step (less sensitive to other
+jobs on a shared machine than wall time; with T threads it is at most T x wall), and a
+per-component breakdown from one extra, instrumented control step: the h network
+pass, g's query MLP, its cross-attention, its decoder MLP, and everything else
+(features, normalisation, sampling noise, rewards, CEM).
 """
 
 from __future__ import annotations
@@ -15,13 +21,47 @@ import json
 import os
 import platform
 import time
+from collections import defaultdict
+from contextlib import contextmanager
 
 import numpy as np
 import torch
 
 from casrl import RunSpec
+from casrl.models.anp import PlanningDecoder
+from casrl.models.ensemble import PlanningEnsemble
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
+
+#: (class, method, component) timed by the breakdown; leaf calls only, so no overlap
+COMPONENTS = [
+    (PlanningEnsemble, "__call__", "h_pass"),
+    (PlanningDecoder, "queries", "g_query"),
+    (PlanningDecoder, "attend", "g_attention"),
+    (PlanningDecoder, "head", "g_decoder"),
+]
+
+
+@contextmanager
+def timed_components(totals: dict[str, float]):
+    """Accumulate wall seconds spent in each component while the block runs."""
+    saved = []
+    for cls, name, key in COMPONENTS:
+        orig = getattr(cls, name)
+        saved.append((cls, name, orig))
+
+        def wrapper(*args, _orig=orig, _key=key, **kwargs):
+            t0 = time.perf_counter()
+            out = _orig(*args, **kwargs)
+            totals[_key] += time.perf_counter() - t0
+            return out
+
+        setattr(cls, name, wrapper)
+    try:
+        yield totals
+    finally:
+        for cls, name, orig in saved:
+            setattr(cls, name, orig)
 
 REFERENCE = {
     "cem.population": 500, "cem.elites": 50, "cem.iterations": 5,
@@ -75,18 +115,28 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
         if len(m._ctx_obs) >= cfg.planner.context_size:
             break
     m.act(obs, "adapt")  # warm-up (allocations, kernel selection)
-    times = []
+    times, cpu = [], []
     for _ in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m.act(obs, "adapt")
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     ms = 1000 * float(np.median(times))
+    totals: dict[str, float] = defaultdict(float)
+    with timed_components(totals):
+        t0 = time.perf_counter()
+        m.act(obs, "adapt")
+        total = time.perf_counter() - t0
+    breakdown = {k: round(1000 * totals[k], 1) for _, _, k in COMPONENTS}
+    breakdown["other"] = round(1000 * total - sum(breakdown.values()), 1)
     flops = planner_flops(cfg, m.in_dim, task.obs_dim)
     return {
         "env": env_name, "method": method, "threads": threads, "dtype": dtype,
         "compute_dtype": str(m.planner.compute_dtype).replace("torch.", ""),
         "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
+        "cpu_ms_per_step_median": round(1000 * float(np.median(cpu)), 1),
         "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1),
+        "breakdown_ms": breakdown,
     }
 
 

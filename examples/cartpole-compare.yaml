@@ -1,5 +1,6 @@
 # Every method on the swing-up cart-pole, 3 seeds, one episode budget (docs/results.md).
-# A reduced planner (population 60, 5 particles, horizon 15) keeps 21 jobs within an hour on 2 cores.
+# A reduced planner (population 50, 5 particles, horizon 15) and 3 adaptive episodes keep
+# 21 jobs within about half an hour on 2 cores: a first comparison, not the paper's budget.
 #   casrl up --workers 2 --submit examples/cartpole-compare.yaml
 name: cartpole-compare
 env: cartpole
@@ -13,17 +14,17 @@ methods:
   - name: pcpo
 seeds: 3
 preset: paper
-episodes: 5
+episodes: 3
 overrides:
-  cem.population: 60
-  cem.elites: 6
+  cem.population: 50
+  cem.elites: 5
   cem.iterations: 3
   planner.particles: 5
   planner.horizon: 15
-  pretrain.random_episodes: 15
-  pretrain.mpc_episodes: 2
-  ensemble.max_grad_steps: 3000
+  pretrain.random_episodes: 12
+  pretrain.mpc_episodes: 1
+  ensemble.max_grad_steps: 1500
   anp.sample_noise: false
-grid: {size: 2, episodes_per_cell: 1}
+grid: {size: {l: 2, p_m: 1, c_m: 2}, episodes_per_cell: 1}
 resources: {device: cpu, threads: 1}
 priority: normal

@@ -89,7 +89,10 @@ def grid_for(job: JobState) -> Grid:
     """The job's evaluation grid, rebuilt by the library from its configuration."""
     from casrl.registry import disturbance_space
 
-    cfg = job_config(job)
+    try:
+        cfg = job_config(job)
+    except Exception as exc:  # noqa: BLE001 - a stored spec this library version rejects
+        raise ResultError(f"cannot rebuild the evaluation grid of {job.method} on {job.env}: {exc}") from exc
     if cfg.eval.mode != "grid":
         raise ResultError(f"{job.method} on {job.env} evaluates on sampled parameters (eval.mode={cfg.eval.mode!r}): no grid")
     space = disturbance_space(job.env)
@@ -291,8 +294,8 @@ def heatmap(
     at the grid value nearest their nominal value (reported in ``fixed``).
     """
     jobs, snap = _read(session, cache, experiment_id, [("eval", metric)])
-    if env is None and jobs:
-        env = jobs[0].env
+    if env is None:  # one environment per heatmap: its parameters are the axes
+        env = next((j.env for j in jobs if method is None or j.method == method), None)
     groups = _groups(jobs, env, method, include)
     view = snap.columns[("eval", metric)]
     at = dict(at or {})

@@ -1,6 +1,6 @@
 """The ``casrl`` command: the library's ``train`` plus the service's commands.
 
-``serve``, ``worker``, ``submit``, ``status`` and ``up`` are the service's.  ``train``
+``serve``, ``worker``, ``submit``, ``status``, ``up`` and ``report`` are the service's.  ``train``
 comes from ``casrl.cli`` and is mounted only when it can be asked for (``train`` itself,
 or help): the worker parent must start without importing more than it needs, and never
 initialises CUDA.
@@ -25,7 +25,7 @@ from service.settings import Settings
 
 app = typer.Typer(help="casrl: Context-Aware Safe RL, as a library and an experiment service", add_completion=False, no_args_is_help=True)
 console = Console(stderr=True)
-SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "up"}
+SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "up", "report"}
 
 
 def _settings(**overrides: Any) -> Settings:
@@ -112,13 +112,24 @@ def summary_table(jobs: list[dict[str, Any]]) -> Table:
     return table
 
 
-def wait_for(client: Any, experiment_id: str, poll: float = 1.0, timeout: float | None = None) -> dict[str, Any]:
-    """Per-method progress bars until every job has ended; returns the final experiment."""
+def wait_for(client: Any, experiment_id: str, poll: float = 0.5, timeout: float | None = None) -> dict[str, Any]:
+    """Per-method progress bars until every job has ended; returns the final experiment.
+
+    Follows the experiment's server-sent events (``/experiments/{id}/events?until=done``):
+    each event redraws the bars (at most every ``poll`` seconds) and the stream's
+    ``done`` event ends the wait.  A dropped connection resumes from the last event id.
+    A server without the stream is polled instead.
+    """
+    import httpx
+
+    from service.sse_client import follow
+
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn())
     bars: dict[tuple[str, str], Any] = {}
     start = time.monotonic()
     with Progress(*columns, console=console) as progress:
-        while True:
+
+        def draw() -> dict[str, Any]:
             exp = client.experiment(experiment_id)
             for m in exp.get("methods") or []:
                 key = (m["env"], m["method"])
@@ -128,11 +139,26 @@ def wait_for(client: Any, experiment_id: str, poll: float = 1.0, timeout: float 
                 c = p["counts"]
                 status = f"{c['finished']}/{p['total']} done, {c['running']} running, {c['failed']} failed"
                 progress.update(bars[key], completed=int(1000 * p["fraction"]), status=status)
+            return exp
+
+        exp = draw()
+        if exp["progress"]["status"] in ("finished", "failed", "cancelled"):
+            return exp
+        try:
+            drawn = time.monotonic()
+            for ev in follow(client.http, experiment_id, after=None, until_done=True, timeout=timeout):
+                if ev.event == "done" or time.monotonic() - drawn >= poll:
+                    exp, drawn = draw(), time.monotonic()
+            return exp
+        except httpx.HTTPStatusError:
+            pass  # no event stream on this server: poll
+        while True:
+            exp = draw()
             if exp["progress"]["status"] in ("finished", "failed", "cancelled"):
                 return exp
             if timeout is not None and time.monotonic() - start > timeout:
                 raise TimeoutError(f"experiment {experiment_id} still {exp['progress']['status']} after {timeout}s")
-            time.sleep(poll)
+            time.sleep(max(poll, 1.0))
 
 
 @app.command()
@@ -173,7 +199,8 @@ def submit(
     Console().print(summary_table(jobs))
     base = client.http.base_url
     console.print(f"status: {final['progress']['status']}")
-    console.print(f"results: {base}/experiments/{exp['id']}  (metrics per job: {base}/jobs/<id>/metrics)")
+    console.print(f"results: {base}/#/experiments/{exp['id']} (dashboard), {base}/experiments/{exp['id']}/summary, "
+                  f"casrl report {exp['id']} --out DIR (figures)")
     settings = Settings()
     console.print(f"database: {settings.resolved_database_url}  artifacts: {settings.resolved_artifact_url}/jobs/")
     if final["progress"]["status"] != "finished":
@@ -222,6 +249,63 @@ def status(
     out.print(table)
     if any(j["status"] == "finished" for j in jobs):
         out.print(summary_table(jobs))
+
+
+@app.command()
+def report(
+    experiment_id: Annotated[str, typer.Argument(help="an experiment id")],
+    out: Annotated[Path, typer.Option("--out", help="folder for the figures (created if missing)")] = Path("report"),
+    api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key (CASRL_API_KEY)")] = None,
+    formats: Annotated[str, typer.Option(help="comma-separated figure formats")] = "png,svg",
+) -> None:
+    """Save all of an experiment's figures (curves, heatmaps, model error) and its summary in a folder."""
+    from service.client import ApiError
+
+    client = _client(api_url, api_key)
+    try:
+        written = save_report(client, experiment_id, out, [f.strip() for f in formats.split(",") if f.strip()])
+    except ApiError as exc:
+        console.print(f"[red]report failed:[/red] {exc}")
+        raise typer.Exit(1) from exc
+    for path in written:
+        print(path)
+    console.print(f"{len(written)} files in {out}")
+
+
+#: (file stem, endpoint, query) of every figure a report holds
+REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
+    ("curves-adapt", "curves", {"metric": "return,violation_rate", "phase": "adapt"}),
+    ("curves-model-error", "curves", {"metric": "mse_safe,mse_unsafe", "phase": "adapt"}),
+    ("heatmap-return", "heatmap", {"metric": "return"}),
+    ("heatmap-violation_rate", "heatmap", {"metric": "violation_rate"}),
+    ("model-error", "model-error", {}),
+)
+
+
+def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) -> list[Path]:
+    """Fetches each figure in each format, and the summary and curves as JSON; returns the files written."""
+    from service.client import ApiError
+
+    out.mkdir(parents=True, exist_ok=True)
+    client.experiment(experiment_id)  # a clear 404 before anything is written
+    written: list[Path] = []
+    for name, endpoint in (("summary", "summary"), ("curves", "curves"), ("model-error", "model-error")):
+        path = out / f"{name}.json"
+        path.write_text(json.dumps(client._json(client.http.get(f"/experiments/{experiment_id}/{endpoint}")), indent=2))
+        written.append(path)
+    for stem, endpoint, query in REPORT_FIGURES:
+        for fmt in formats:
+            response = client.http.get(f"/experiments/{experiment_id}/{endpoint}.{fmt}", params=query, timeout=120)
+            if response.status_code == 422:  # e.g. no grid: that figure does not exist for this experiment
+                console.print(f"[yellow]skipped {stem}.{fmt}:[/yellow] {response.json().get('detail')}")
+                continue
+            if response.status_code >= 400:
+                raise ApiError(response.status_code, response.json() if response.headers.get("content-type", "").startswith("application/json") else response.text)
+            path = out / f"{stem}.{fmt}"
+            path.write_bytes(response.content)
+            written.append(path)
+    return written
 
 
 @app.command()

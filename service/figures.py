@@ -138,8 +138,8 @@ def heatmap_figure(payload: dict[str, Any], fmt: str = "png", title: str | None 
             return render(fig, fmt)
         if math.isclose(lo, hi):
             lo, hi = lo - 0.5, hi + 0.5
-        cmap = matplotlib.colormaps["magma_r" if "violation" in payload["metric"] or "mse" in payload["metric"] else "viridis"].copy()
-        cmap.set_bad("0.85")
+        name = "magma_r" if "violation" in payload["metric"] or "mse" in payload["metric"] else "viridis"
+        cmap = matplotlib.colormaps[name].with_extremes(bad="0.85")
         x, y = payload["x"], payload["y"]
         image = None
         for ax, m in zip(axes, methods):
@@ -151,7 +151,7 @@ def heatmap_figure(payload: dict[str, Any], fmt: str = "png", title: str | None 
                     if np.isfinite(v):
                         frac = (v - lo) / (hi - lo)
                         ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=7,
-                                color="white" if (frac > 0.6) == cmap.name.endswith("_r") else "black")
+                                color="white" if (frac > 0.6) == name.endswith("_r") else "black")
             ax.set_xticks(range(nx), _ticks(x["values"]))
             ax.set_yticks(range(ny), _ticks(y["values"]))
             ax.set_xlabel(f"{x['name']} ({x['unit']})" if x.get("unit") else x["name"])
@@ -169,14 +169,17 @@ def model_error_figure(payload: dict[str, Any], fmt: str = "png", title: str | N
     """Per phase: bars of safe / unsafe one-step MSE per method, with 95% intervals."""
     import matplotlib
 
-    phases = [p for p in ("pretrain", "adapt", "eval") if any(p in m["phases"] for m in payload["methods"])]
+    phases = [
+        p for p in ("pretrain", "adapt", "eval")
+        if any(s.get("n") for m in payload["methods"] for s in m["phases"].get(p, {}).values())
+    ]
     with matplotlib.rc_context(_STYLE):
         fig = _figure(4.0 * max(1, len(phases)), 3.2)
         axes = fig.subplots(1, max(1, len(phases)), squeeze=False)[0]
         if not phases:
             _empty(axes[0], "no model error recorded yet")
         methods = [m for m in payload["methods"] if m["phases"]]
-        positive = []
+        finite: list[float] = []
         for ax, phase in zip(axes, phases):
             xs = np.arange(len(methods))
             for k, (name, hatch) in enumerate((("mse_safe", ""), ("mse_unsafe", "//"))):
@@ -188,7 +191,7 @@ def model_error_figure(payload: dict[str, Any], fmt: str = "png", title: str | N
                     lo, hi = s.get("ci_low"), s.get("ci_high")
                     errs[0].append(0.0 if lo is None or mean is None else max(0.0, mean - max(lo, 0.0)))
                     errs[1].append(0.0 if hi is None or mean is None else hi - mean)
-                positive += [v for v in means if np.isfinite(v) and v > 0]
+                finite += [v for v in means if np.isfinite(v)]
                 ax.bar(xs + (k - 0.5) * 0.38, means, 0.38, yerr=errs, capsize=2,
                        color=[color(m["method"]) for m in methods], alpha=1.0 if k == 0 else 0.55,
                        hatch=hatch, edgecolor="black", linewidth=0.4, label="safe" if k == 0 else "unsafe")
@@ -197,7 +200,7 @@ def model_error_figure(payload: dict[str, Any], fmt: str = "png", title: str | N
             ax.set_ylabel("one-step MSE")
             ax.legend(frameon=False)
             ax.grid(axis="x", visible=False)
-        if positive and max(positive) / min(positive) > 30:
+        if finite and min(finite) > 0 and max(finite) / min(finite) > 30:  # MSEs span decades
             for ax in axes[: len(phases)]:
                 ax.set_yscale("log")
         fig.suptitle(title or "model error in the safe and the unsafe region (mean over seeds, 95% interval)")

@@ -38,6 +38,11 @@ MAX_CATCHUP_EVENTS = 20_000
 _PAGE = 1000
 
 
+def _key(job: int, episode: int, cell: int) -> int:
+    """One int per (job, episode, cell): jobs < 2^19, episodes < 2^24, cells < 2^20."""
+    return (job << 44) | (episode << 20) | cell
+
+
 class Column:
     """One (phase, metric) of one experiment: growable arrays and a first-write-wins key set."""
 
@@ -47,7 +52,7 @@ class Column:
         self.cell = np.empty(capacity, dtype=np.int32)
         self.value = np.empty(capacity, dtype=np.float64)
         self.size = 0
-        self._keys: set[tuple[int, int, int]] = set()
+        self._keys: set[int] = set()
 
     def _grow(self, need: int) -> None:
         cap = max(need, 2 * len(self.value))
@@ -58,7 +63,7 @@ class Column:
             setattr(self, name, new)
 
     def add(self, job: int, episode: int, cell: int, value: float | None) -> None:
-        key = (job, episode, cell)
+        key = _key(job, episode, cell)
         if key in self._keys:  # first write wins, as in the table
             return
         self._keys.add(key)
@@ -68,6 +73,18 @@ class Column:
         self.job[i], self.episode[i], self.cell[i] = job, episode, cell
         self.value[i] = np.nan if value is None else value
         self.size = i + 1
+
+    def extend_unique(self, job: np.ndarray, episode: np.ndarray, cell: np.ndarray, value: np.ndarray) -> None:
+        """Appends rows known to be new and distinct (a table read into an empty column)."""
+        n = len(value)
+        if self.size + n > len(self.value):
+            self._grow(self.size + n)
+        end = self.size + n
+        self.job[self.size : end], self.episode[self.size : end] = job, episode
+        self.cell[self.size : end], self.value[self.size : end] = cell, value
+        keys = (job.astype(np.int64) << 44) | (episode.astype(np.int64) << 20) | cell.astype(np.int64)
+        self._keys.update(keys.tolist())
+        self.size = end
 
     def snapshot(self) -> ColumnView:
         """Arrays up to the current size; positions below it never change, so no copy."""
@@ -113,9 +130,17 @@ class ExperimentFrame:
 
     # ------------------------------------------------------------------ loading
     def _load(self, session: Session, key: Key) -> None:
-        col = Column()
-        for job_id, episode, cell, value in queries.metric_values(session, self.experiment_id, *key):
-            col.add(self.job_code(job_id), episode, self.cell_code(cell), value)
+        rows = queries.metric_values(session, self.experiment_id, *key)
+        col = Column(max(1024, len(rows)))
+        if rows:
+            jobs, episodes, cells, values = zip(*rows)
+            job_code, cell_code = self.job_code, self.cell_code
+            col.extend_unique(
+                np.array([job_code(j) for j in jobs], dtype=np.int32),
+                np.array(episodes, dtype=np.int32),
+                np.array([cell_code(c) for c in cells], dtype=np.int32),
+                np.array(values, dtype=np.float64),  # None (a non-finite value) -> NaN
+            )
         self.columns[key] = col
 
     def _apply(self, session: Session, upto: int) -> None:
@@ -140,7 +165,9 @@ class ExperimentFrame:
         seq = queries.event_seq(session, self.experiment_id)
         if seq is None:
             return False
-        if seq - self.seq > MAX_CATCHUP_EVENTS and self.columns:
+        if not self.columns:
+            self.seq = seq  # nothing loaded yet: the reads below see everything up to seq
+        elif seq - self.seq > MAX_CATCHUP_EVENTS:
             reload = list(self.columns)
             self.columns.clear()
             self.seq = seq

@@ -360,9 +360,11 @@ class ANP(nn.Module):
         return torch.logsumexp(logp, dim=1) - math.log(n_z)
 
 
-# Row blocks of the planner's cross-attention hold about this many scores (1 MB of
-# float32), so the score block stays in a core's L2 between its three passes.
-_BLOCK_SCORES = 2**18
+# Row blocks of the planner's cross-attention hold at most this many scores (16 MB of
+# float32), which bounds memory for large batches.  Smaller, cache-sized blocks were
+# measured slower: the planner's 10,000 rows x 200 keys x 2 heads (4M scores) run as one
+# block, since each extra block costs three more kernel calls (~10 us each).
+_BLOCK_SCORES = 2**22
 
 
 def _linear_chain(seq: nn.Sequential) -> list[tuple[Tensor, Tensor | None, str]]:
@@ -390,11 +392,11 @@ class PlanningDecoder:
     decoder's first), and each layer is one fused matmul + bias + ReLU kernel.  In
     float32 the layers are the very ops of ``decode`` (``nn.Linear``, in-place ReLU).
 
-    The cross-attention runs per head in a (keys x rows) layout, in row blocks whose
-    score tile stays in cache between its matmul, exp and matmul passes; it is the
-    same shifted-exponent computation as ``_attend`` (exponents <= 0, padded keys
-    impossible here because the fast path is for unmasked contexts).  Contexts with a
-    batch or a mask fall back to :meth:`ANP.decode`.
+    The cross-attention runs per head in a (keys x rows) layout, where both matmuls
+    are cheaper for MKL than in the (rows x keys) layout (~2x for the second one), in
+    row blocks that bound the score tensor; it is the same shifted-exponent computation
+    as ``_attend`` (exponents <= 0; no padded keys, the fast path is for unmasked
+    contexts).  Contexts with a batch or a mask fall back to :meth:`ANP.decode`.
 
     ``__call__(x)`` takes the ``(N, x_dim)`` rows whose z were given and returns float32
     ``(N, y_dim)`` mean and sigma.
@@ -420,6 +422,7 @@ class PlanningDecoder:
             wq, bq = model.w_q.weight.detach(), model.w_q.bias.detach()
             if fold:  # w_q(W x + b) = (Wq W) x + (Wq b + bq): one layer fewer
                 w, b, act = query[-1]
+                assert act == "none", "the query MLP ends in a linear layer"
                 query[-1] = (wq @ w, wq @ b + bq if b is not None else bq, act)
             else:
                 query.append((wq, bq, "none"))
@@ -456,8 +459,12 @@ class PlanningDecoder:
             x = linear_act(x, w, b, act, fused)
         return x
 
-    def _attend(self, q: Tensor) -> Tensor:
-        """Float32 ``(N, H * dk)`` queries -> ``(N, H * dv)`` attention outputs."""
+    def queries(self, x: Tensor) -> Tensor:
+        """Compute-dtype rows -> float32 ``(N, H * dk)`` attention queries (query MLP, ``w_q``)."""
+        return self._run(x, self.query).float()
+
+    def attend(self, q: Tensor) -> Tensor:
+        """Float32 ``(N, H * dk)`` queries -> float32 ``(N, H * dv)`` attention outputs."""
         model, n = self.model, q.shape[0]
         heads, dk = model.heads, model.dk
         qh = q.view(n, heads, dk)
@@ -476,6 +483,13 @@ class PlanningDecoder:
         att = out[:, :dk] / out[:, dk:].clamp_min(1e-30)  # (H, dv, N)
         return att.permute(2, 0, 1).reshape(n, heads * dk)
 
+    def head(self, att: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Attention outputs and compute-dtype rows -> float32 mean and sigma (decoder MLP)."""
+        att = att.to(self.dtype)
+        r = att if self.w_o is None else F.linear(att, self.w_o)
+        mean, raw = split_last(self._run(torch.cat([r, self.z, x], -1), self.dec), 2)
+        return mean, F.softplus(raw).mul_(1 - _SIGMA_FLOOR).add_(_SIGMA_FLOOR)
+
     @torch.no_grad()
     def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
         if x.shape[0] != self.rows:
@@ -485,9 +499,7 @@ class PlanningDecoder:
             return mean[0], sigma[0]
         xd = x.to(self.dtype)
         if self.ctx.empty:
-            att = x.new_zeros(x.shape[0], self.model.det_dim, dtype=self.dtype)
+            att = x.new_zeros(x.shape[0], self.model.det_dim)
         else:
-            att = self._attend(self._run(xd, self.query).float()).to(self.dtype)
-        r = att if self.w_o is None else F.linear(att, self.w_o)
-        mean, raw = split_last(self._run(torch.cat([r, self.z, xd], -1), self.dec), 2)
-        return mean, F.softplus(raw).mul_(1 - _SIGMA_FLOOR).add_(_SIGMA_FLOOR)
+            att = self.attend(self.queries(xd))
+        return self.head(att, xd)

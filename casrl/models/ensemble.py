@@ -41,6 +41,7 @@ def fused_linear_available(dtype: torch.dtype, device: torch.device) -> bool:
 def split_last(x: torch.Tensor, parts: int) -> torch.Tensor:
     """``(..., parts * k)`` -> contiguous float32 ``(parts, ..., k)`` in one copy."""
     k = x.shape[-1] // parts
+    x = x.float()  # cast while contiguous: a strided bf16 -> fp32 copy is ~5x slower
     view = x.view(*x.shape[:-1], parts, k).movedim(-2, 0)
     return torch.empty(view.shape, dtype=torch.float32, device=x.device).copy_(view)
 

@@ -8,6 +8,8 @@ alone for PETS, the adapted network for MAML) and which constraint terms are on.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import sys
 from typing import Literal
 
 import torch
@@ -61,6 +63,32 @@ def resolve_dtype(choice: str, device: torch.device, rows: int = BF16_MIN_ROWS) 
     return torch.bfloat16 if (_cpu_has_amx() and rows >= BF16_MIN_ROWS) else torch.float32
 
 
+_MALLOC_TUNED = False
+
+
+def keep_freed_memory_in_heap() -> bool:
+    """Stop glibc from handing freed MB-sized blocks back to the OS (once per process).
+
+    A control step allocates and frees a few thousand 0.1-3 MB activation tensors.  By
+    default glibc serves blocks above a moving threshold with fresh ``mmap``s and trims
+    the heap top back to the OS, so those tensors page-fault in again at every step
+    (measured: ~250,000 minor faults per control step, 20-40 % of its time, more in VMs).
+    Raising the mmap and trim thresholds keeps the memory in the heap for reuse; it costs
+    nothing but a resident heap at its high-water mark.  No effect off glibc.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED or not sys.platform.startswith("linux"):
+        return _MALLOC_TUNED
+    try:
+        libc = ctypes.CDLL(None)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+        ok = libc.mallopt(m_mmap_threshold, 32 << 20) == 1 and libc.mallopt(m_trim_threshold, 1 << 30) == 1
+    except (OSError, AttributeError):
+        ok = False
+    _MALLOC_TUNED = ok
+    return ok
+
+
 class MPCPlanner:
     def __init__(
         self,
@@ -80,6 +108,8 @@ class MPCPlanner:
             task.max_abs_reward + cfg.action_cost * float(((self.high - self.low) ** 2).sum()), cfg.horizon
         )
         self.compute_dtype = resolve_dtype(cfg.dtype, device, cem_cfg.population * cfg.particles)
+        if device.type == "cpu" and cem_cfg.population * cfg.particles >= BF16_MIN_ROWS:
+            keep_freed_memory_in_heap()
 
     def autocast(self) -> contextlib.AbstractContextManager:
         """Network passes run in ``compute_dtype``; states and returns stay float32."""

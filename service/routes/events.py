@@ -55,8 +55,8 @@ def _start(last_event_id: str | None, after: int) -> int:
         value = int(last_event_id.strip())
     except ValueError as exc:
         raise HTTPException(400, f"Last-Event-ID must be an event seq (an integer), got {last_event_id!r}") from exc
-    if value < 0:
-        raise HTTPException(400, "Last-Event-ID must be >= 0")
+    if not 0 <= value <= 2**62:
+        raise HTTPException(400, "Last-Event-ID must be an event seq in [0, 2^62]")
     return value
 
 
@@ -77,17 +77,21 @@ async def stream_events(
     until: Annotated[
         str | None, Query(pattern="^done$", description="'done': send a final 'done' event and close once every job has ended")
     ] = None,
+    from_: Annotated[
+        str, Query(alias="from", pattern="^(start|now)$", description="now: only events after the latest (ignores after=)")
+    ] = "start",
     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=32)] = None,
 ) -> EventSourceResponse:
     """Job status changes (``job.status``), per-episode metrics (``metrics``) and ``experiment.created``, in seq order."""
-    start = _start(last_event_id, after)
 
-    def exists() -> bool:
+    def latest() -> int | None:
         with c.db.read() as session:
-            return queries.get_experiment(session, experiment_id) is not None
+            return queries.event_seq(session, experiment_id)
 
-    if not await run_in_threadpool(exists):
+    seq_now = await run_in_threadpool(latest)
+    if seq_now is None:
         raise HTTPException(404, f"no experiment {experiment_id}")
+    start = _start(last_event_id, seq_now if from_ == "now" else after)
 
     def fetch(since: int) -> tuple[list[Any], str | None]:
         with c.db.read() as session:

@@ -1,0 +1,363 @@
+// casrl dashboard: plain JavaScript over the service's read API, no build step.
+// Views: "#/" lists experiments; "#/experiments/<id>" shows one, kept live through the
+// experiment's server-sent events (each event schedules a throttled refresh).
+"use strict";
+
+const METRICS = ["return", "violation_rate", "violation_count", "mse_safe", "mse_unsafe", "planning_ms"];
+const PHASES = ["adapt", "eval", "pretrain"];
+const ORDER = ["casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo"];
+const PALETTE = ["#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f"];
+const REFRESH_MS = 1500;
+const LIST_POLL_MS = 4000;
+
+let current = null; // the active view: {stop()}
+
+function color(method) {
+  let i = ORDER.indexOf(method);
+  if (i < 0) i = ORDER.length + [...method].reduce((a, c) => a + c.charCodeAt(0), 0);
+  return PALETTE[i % PALETTE.length];
+}
+
+function el(tag, attrs, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === null || v === undefined) continue;
+    if (k === "class") node.className = v;
+    else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+    else node.setAttribute(k, v);
+  }
+  for (const c of children.flat()) {
+    if (c === null || c === undefined) continue;
+    node.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return node;
+}
+
+async function getJSON(path) {
+  const r = await fetch(path, { headers: { Accept: "application/json" } });
+  if (!r.ok) {
+    let msg = r.statusText;
+    try { const b = await r.json(); msg = b.message || b.detail || msg; } catch (e) { /* not JSON */ }
+    throw new Error(`${r.status}: ${typeof msg === "string" ? msg : JSON.stringify(msg)}`);
+  }
+  return r.json();
+}
+
+function fmt(v, digits = 3) {
+  if (v === null || v === undefined || !isFinite(v)) return "–";
+  const a = Math.abs(v);
+  if (a !== 0 && (a < 1e-3 || a >= 1e5)) return v.toExponential(2);
+  return Number(v.toPrecision(digits)).toString();
+}
+
+function spreadText(s) {
+  if (!s || !s.n) return "–";
+  const half = s.ci_high !== null && s.mean !== null ? s.ci_high - s.mean : null;
+  return `${fmt(s.mean)}${half !== null ? " ± " + fmt(half, 2) : ""} (n=${s.n})`;
+}
+
+function statusBadge(status) { return el("span", { class: `status ${status}` }, status); }
+
+function progressBar(p) {
+  const bar = el("span", { class: `bar ${p.status}` }, el("span", { style: `width:${(100 * p.fraction).toFixed(1)}%` }));
+  return el("span", {}, bar, " ", `${Math.round(100 * p.fraction)}%`);
+}
+
+function setLive(on, text) {
+  const live = document.getElementById("live");
+  live.className = on ? "live on" : "live";
+  live.textContent = text || "";
+}
+
+// ------------------------------------------------------------------ list of experiments
+function listView(root) {
+  let timer = null;
+  let stopped = false;
+  const body = el("tbody");
+  root.replaceChildren(
+    el("h1", {}, "Experiments"),
+    el("table", { id: "experiments" },
+      el("thead", {}, el("tr", {}, ["name", "id", "created", "jobs", "status", "progress", "counts"].map((h) => el("th", {}, h)))),
+      body),
+  );
+  async function load() {
+    try {
+      const page = await getJSON("/experiments?limit=100");
+      body.replaceChildren(...page.items.map((e) => {
+        const c = e.progress.counts;
+        return el("tr", { "data-id": e.id },
+          el("td", {}, el("a", { href: `#/experiments/${e.id}` }, e.name)),
+          el("td", { class: "small muted" }, e.id),
+          el("td", { class: "small" }, e.created_at.slice(0, 19).replace("T", " ")),
+          el("td", { class: "num" }, e.job_count),
+          el("td", {}, statusBadge(e.progress.status)),
+          el("td", {}, progressBar(e.progress)),
+          el("td", { class: "small" }, `${c.finished} finished, ${c.running} running, ${c.queued} queued, ${c.failed} failed, ${c.cancelled} cancelled`));
+      }));
+      if (!page.items.length) body.replaceChildren(el("tr", {}, el("td", { colspan: 7, class: "muted" }, "no experiments yet: casrl submit spec.yaml")));
+    } catch (err) {
+      body.replaceChildren(el("tr", {}, el("td", { colspan: 7, class: "error" }, String(err.message || err))));
+    }
+    if (!stopped) timer = setTimeout(load, LIST_POLL_MS);
+  }
+  load();
+  setLive(false, "");
+  return { stop() { stopped = true; clearTimeout(timer); } };
+}
+
+// ------------------------------------------------------------------ one experiment
+function hasGrid(spec) {
+  const grid = spec.grid || {};
+  const overrides = spec.overrides || {};
+  return grid.mode !== "sample" && overrides["eval.mode"] !== "sample";
+}
+
+function experimentView(root, id) {
+  const state = { metric: "return", phase: "adapt", hmMetric: "return", x: null, y: null, at: {}, seq: 0 };
+  let source = null;
+  let pending = null;
+  let stopped = false;
+
+  const head = el("div");
+  const methodsBox = el("div");
+  const summaryBox = el("div");
+  const curvesPlot = el("div", { id: "curves-plot", class: "plot" });
+  const curvesNotes = el("ul", { class: "notes" });
+  const heatPlot = el("div", { id: "heatmap-plot", class: "plot" });
+  const heatInfo = el("div", { class: "small muted" });
+  const heatControls = el("div", { class: "controls" });
+  const errorPlot = el("div", { id: "model-error-plot", class: "plot" });
+  const jobsBox = el("div");
+
+  const metricSel = el("select", { id: "curve-metric", onchange: (e) => { state.metric = e.target.value; refresh(); } },
+    METRICS.map((m) => el("option", { value: m }, m)));
+  const phaseSel = el("select", { id: "curve-phase", onchange: (e) => { state.phase = e.target.value; refresh(); } },
+    PHASES.map((p) => el("option", { value: p }, p)));
+  const hmMetricSel = el("select", { id: "heatmap-metric", onchange: (e) => { state.hmMetric = e.target.value; refresh(); } },
+    METRICS.map((m) => el("option", { value: m }, m)));
+
+  root.replaceChildren(
+    el("p", {}, el("a", { href: "#/" }, "← all experiments")),
+    head,
+    methodsBox,
+    el("h2", {}, "Summary"),
+    summaryBox,
+    el("h2", {}, "Curves"),
+    el("div", { class: "controls" }, el("label", {}, "metric "), metricSel, el("label", {}, "phase "), phaseSel,
+      el("span", { class: "small muted" }, "mean across seeds; band: 95% Student-t interval")),
+    el("div", { class: "panel" }, curvesPlot, curvesNotes),
+    el("h2", {}, "Evaluation grid"),
+    el("div", { class: "controls" }, el("label", {}, "metric "), hmMetricSel, heatControls),
+    el("div", { class: "panel" }, heatPlot, heatInfo),
+    el("h2", {}, "Model error"),
+    el("div", { class: "panel" }, errorPlot),
+    el("h2", {}, "Jobs"),
+    jobsBox,
+    el("p", { class: "links" },
+      el("a", { href: `/experiments/${id}/metrics.csv` }, "metrics.csv"),
+      el("a", { href: `/experiments/${id}/metrics.parquet` }, "metrics.parquet"),
+      el("a", { href: `/experiments/${id}/metrics.jsonl` }, "metrics.jsonl"),
+      el("a", { href: `/experiments/${id}/curves.svg`, target: "_blank" }, "curves.svg"),
+      el("a", { href: `/experiments/${id}/heatmap.svg`, target: "_blank" }, "heatmap.svg"),
+      el("a", { href: `/experiments/${id}/model-error.svg`, target: "_blank" }, "model-error.svg")),
+  );
+
+  function renderHead(exp) {
+    const c = exp.progress.counts;
+    head.replaceChildren(
+      el("h1", {}, exp.name, " ", statusBadge(exp.progress.status)),
+      el("div", { class: "small muted" }, `${exp.id} · created ${exp.created_at.slice(0, 19).replace("T", " ")} · ${exp.job_count} jobs · `,
+        `${c.finished} finished, ${c.running} running, ${c.queued} queued, ${c.failed} failed, ${c.cancelled} cancelled`),
+    );
+    methodsBox.replaceChildren(el("table", { id: "method-progress" },
+      el("thead", {}, el("tr", {}, ["env", "method", "progress", "status", "jobs"].map((h) => el("th", {}, h)))),
+      el("tbody", {}, (exp.methods || []).map((m) => el("tr", {},
+        el("td", {}, m.env), el("td", {}, m.method), el("td", {}, progressBar(m.progress)),
+        el("td", {}, statusBadge(m.progress.status)),
+        el("td", { class: "small" }, `${m.progress.counts.finished}/${m.progress.total} finished, ${m.progress.counts.running} running, ${m.progress.counts.failed} failed`))))));
+  }
+
+  function renderSummary(s) {
+    const cols = [["final_return", "final return"], ["violation_rate", "violation rate"], ["early_violation_rate", "early violation rate"],
+      ["eval_return", "eval return"], ["eval_violation_rate", "eval violation rate"]];
+    summaryBox.replaceChildren(
+      el("table", { id: "summary" },
+        el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "seeds"), cols.map(([, t]) => el("th", {}, t)))),
+        el("tbody", {}, s.methods.map((m) => el("tr", {},
+          el("td", {}, el("span", { style: `color:${color(m.method)}` }, "■ "), m.method, s.methods.some((o) => o.env !== m.env) ? ` (${m.env})` : ""),
+          el("td", { class: "num" }, `${m.status.finished}/${m.seeds}`),
+          cols.map(([k]) => el("td", { class: "num" }, spreadText(m[k]))))))),
+      el("div", { class: "small muted" },
+        `mean ± 95% CI half-width (n seeds). Early: adaptive episodes [0, ${s.methods[0] ? s.methods[0].early_window[1] : "w"}); `,
+        `final: the last ${Math.round(100 * s.window)}% of the planned adaptive episodes.`),
+    );
+  }
+
+  function renderCurves(c) {
+    const traces = [];
+    for (const m of c.methods) {
+      const col = color(m.method);
+      const xs = [], lo = [], hi = [];
+      m.episodes.forEach((x, i) => { if (m.ci_low[i] !== null && m.ci_high[i] !== null) { xs.push(x); lo.push(m.ci_low[i]); hi.push(m.ci_high[i]); } });
+      if (xs.length) {
+        traces.push({ x: xs.concat(xs.slice().reverse()), y: hi.concat(lo.slice().reverse()), fill: "toself", type: "scatter", mode: "lines",
+          line: { width: 0, color: col }, fillcolor: col + "33", hoverinfo: "skip", showlegend: false, legendgroup: m.method, name: `${m.method} 95% CI` });
+      }
+      traces.push({ x: m.episodes, y: m.mean, type: "scatter", mode: m.episodes.length < 3 ? "lines+markers" : "lines",
+        name: `${m.method} (n≤${Math.max(0, ...m.n)})`, legendgroup: m.method, line: { color: col, width: 2 },
+        customdata: m.n, hovertemplate: "episode %{x}<br>mean %{y:.4g}<br>n=%{customdata}<extra>" + m.method + "</extra>" });
+    }
+    const layout = { margin: { l: 60, r: 20, t: 10, b: 45 }, height: 340, xaxis: { title: { text: `${c.phase} episode` }, zeroline: false },
+      yaxis: { title: { text: c.metric.replace(/_/g, " ") }, zeroline: false }, legend: { orientation: "h", y: -0.2 }, hovermode: "closest" };
+    if (c.planned_episodes) layout.xaxis.range = [-0.5, c.planned_episodes - 0.5];
+    if ((c.planned_episodes || c.episodes.length) <= 20) layout.xaxis.dtick = 1;
+    Plotly.react(curvesPlot, traces, layout, { displaylogo: false, responsive: true });
+    curvesNotes.replaceChildren(...c.notes.map((n) => el("li", {}, n)));
+  }
+
+  function renderHeatControls(h) {
+    const names = h.params.map((p) => p.name);
+    const axisSel = (which) => el("select", { id: `heatmap-${which}`, onchange: (e) => { state[which] = e.target.value; refresh(); } },
+      names.map((n) => el("option", { value: n, selected: h[which].name === n ? "selected" : null }, n)));
+    const fixed = h.params.filter((p) => p.name !== h.x.name && p.name !== h.y.name).map((p) => [
+      el("label", {}, `${p.name} `),
+      el("select", { onchange: (e) => { state.at[p.name] = e.target.value; refresh(); } },
+        p.values.map((v) => el("option", { value: v, selected: Math.abs(v - h.fixed[p.name]) < 1e-9 ? "selected" : null }, fmt(v)))),
+    ]);
+    heatControls.replaceChildren(el("label", {}, "x "), axisSel("x"), el("label", {}, "y "), axisSel("y"), ...fixed.flat());
+  }
+
+  function renderHeatmap(h) {
+    const n = h.methods.length;
+    const traces = [];
+    const layout = { margin: { l: 60, r: 20, t: 30, b: 50 }, height: 340, annotations: [],
+      coloraxis: { cmin: h.scale.min, cmax: h.scale.max, colorscale: /violation|mse/.test(h.metric) ? "Magma" : "Viridis",
+        reversescale: /violation|mse/.test(h.metric), colorbar: { title: { text: h.metric.replace(/_/g, " ") } } } };
+    const gap = 0.06;
+    const width = (0.92 - gap * (n - 1)) / Math.max(n, 1);
+    h.methods.forEach((m, i) => {
+      const suffix = i === 0 ? "" : String(i + 1);
+      const x0 = i * (width + gap);
+      layout[`xaxis${suffix}`] = { domain: [x0, x0 + width], title: { text: `${h.x.name}${h.x.unit ? " (" + h.x.unit + ")" : ""}` },
+        type: "category", anchor: `y${suffix}` };
+      layout[`yaxis${suffix}`] = { title: { text: i === 0 ? `${h.y.name}${h.y.unit ? " (" + h.y.unit + ")" : ""}` : "" }, type: "category", anchor: `x${suffix}` };
+      layout.annotations.push({ text: `<b>${m.method}</b>`, x: x0 + width / 2, y: 1.08, xref: "paper", yref: "paper", showarrow: false, font: { color: color(m.method) } });
+      traces.push({ type: "heatmap", z: m.mean, x: h.x.values.map((v) => fmt(v)), y: h.y.values.map((v) => fmt(v)), coloraxis: "coloraxis",
+        xaxis: `x${suffix}`, yaxis: `y${suffix}`, customdata: m.n, name: m.method, xgap: 1, ygap: 1,
+        hovertemplate: `${h.x.name}=%{x}<br>${h.y.name}=%{y}<br>mean %{z:.4g}<br>n=%{customdata}<extra>${m.method}</extra>` });
+    });
+    Plotly.react(heatPlot, traces, layout, { displaylogo: false, responsive: true });
+    const fixed = Object.entries(h.fixed).map(([k, v]) => `${k}=${fmt(v)}`).join(", ");
+    heatInfo.textContent = `${h.env}: per cell, the mean over seeds of each seed's mean in the cell; one colour scale for all methods` +
+      (fixed ? `; held at ${fixed}` : "");
+  }
+
+  function renderModelError(me) {
+    const hasValue = (m, p) => Object.values(m.phases[p] || {}).some((s) => s.n > 0);
+    const phases = PHASES.filter((p) => me.methods.some((m) => hasValue(m, p)));
+    const traces = [];
+    for (const [name, opacity] of [["mse_safe", 1.0], ["mse_unsafe", 0.55]]) {
+      const xs = [], ys = [], up = [], down = [], cols = [];
+      for (const phase of phases) for (const m of me.methods) {
+        const s = (m.phases[phase] || {})[name];
+        const ok = s && s.ci_high !== null && s.mean !== null;
+        xs.push(`${m.method} · ${phase}`); ys.push(s ? s.mean : null); cols.push(color(m.method));
+        up.push(ok ? s.ci_high - s.mean : 0);
+        down.push(ok ? s.mean - Math.max(0, s.ci_low) : 0); // an MSE is never negative
+      }
+      traces.push({ type: "bar", name: name === "mse_safe" ? "safe" : "unsafe", x: xs, y: ys, opacity,
+        marker: { color: cols, pattern: { shape: name === "mse_safe" ? "" : "/" } },
+        error_y: { type: "data", array: up, arrayminus: down, visible: true } });
+    }
+    Plotly.react(errorPlot, traces, { barmode: "group", height: 320, margin: { l: 60, r: 20, t: 10, b: 80 },
+      yaxis: { title: { text: "one-step MSE" } }, legend: { orientation: "h", y: 1.1 } }, { displaylogo: false, responsive: true });
+  }
+
+  function renderJobs(jobs) {
+    jobsBox.replaceChildren(el("table", { id: "jobs" },
+      el("thead", {}, el("tr", {}, ["job", "env", "method", "seed", "status", "attempt", "episodes", "now", "heartbeat", "error"].map((h) => el("th", {}, h)))),
+      el("tbody", {}, jobs.map((j) => el("tr", { "data-status": j.status },
+        el("td", { class: "small muted" }, j.id),
+        el("td", {}, j.env), el("td", {}, j.method), el("td", { class: "num" }, j.seed), el("td", {}, statusBadge(j.status)),
+        el("td", { class: "num" }, j.attempt), el("td", { class: "num" }, j.episodes_total ? `${j.episodes_done}/${j.episodes_total}` : j.episodes_done),
+        el("td", { class: "small" }, j.current_phase ? `${j.current_phase} ${j.current_episode}` : ""),
+        el("td", { class: "small" }, (j.heartbeat_at || "").slice(11, 19)),
+        el("td", {}, j.error ? el("details", {}, el("summary", { class: "error" }, j.error.split("\n")[0].slice(0, 140)),
+          el("pre", {}, j.traceback || j.error)) : ""))))));
+  }
+
+  async function load() {
+    const exp = await getJSON(`/experiments/${id}`);
+    renderHead(exp);
+    const q = new URLSearchParams({ metric: state.metric, phase: state.phase });
+    const hq = new URLSearchParams({ metric: state.hmMetric });
+    if (state.x) hq.set("x", state.x);
+    if (state.y) hq.set("y", state.y);
+    const at = Object.entries(state.at).filter(([k]) => k !== state.x && k !== state.y).map(([k, v]) => `${k}=${v}`).join(",");
+    if (at) hq.set("at", at);
+    const grid = hasGrid(exp.spec);
+    const [summary, curves, heat, modelErr, jobs] = await Promise.all([
+      getJSON(`/experiments/${id}/summary`),
+      getJSON(`/experiments/${id}/curves?${q}`),
+      grid ? getJSON(`/experiments/${id}/heatmap?${hq}`) : Promise.resolve(null),
+      getJSON(`/experiments/${id}/model-error`),
+      getJSON(`/experiments/${id}/jobs?limit=1000`),
+    ]);
+    renderSummary(summary);
+    renderCurves(curves);
+    if (heat && heat.x) {
+      renderHeatControls(heat);
+      renderHeatmap(heat);
+    } else {
+      heatPlot.replaceChildren(el("p", { class: "muted" }, "this experiment evaluates on sampled parameters: no grid"));
+    }
+    renderModelError(modelErr);
+    renderJobs(jobs.items);
+    return Math.max(curves.seq, summary.seq);
+  }
+
+  async function refresh() {
+    if (stopped) return;
+    try {
+      const seq = await load();
+      if (!source && !stopped) follow(seq);
+    } catch (err) {
+      head.replaceChildren(el("p", { class: "error" }, String(err.message || err)));
+    }
+  }
+
+  function schedule() {
+    if (pending || stopped) return;
+    pending = setTimeout(() => { pending = null; refresh(); }, REFRESH_MS);
+  }
+
+  function follow(seq) {
+    // the page just read everything up to seq: follow from there; reconnects send Last-Event-ID
+    source = new EventSource(`/experiments/${id}/events?after=${seq}`);
+    source.onopen = () => setLive(true, "live");
+    source.onerror = () => setLive(false, "reconnecting…");
+    for (const kind of ["metrics", "job.status", "experiment.created"]) {
+      source.addEventListener(kind, (ev) => { setLive(true, `live · event ${ev.lastEventId}`); schedule(); });
+    }
+  }
+
+  refresh();
+  return {
+    stop() {
+      stopped = true;
+      clearTimeout(pending);
+      if (source) source.close();
+      setLive(false, "");
+    },
+  };
+}
+
+function route() {
+  if (current) current.stop();
+  const root = document.getElementById("view");
+  const m = location.hash.match(/^#\/experiments\/(exp_[0-9a-f]{16})$/);
+  current = m ? experimentView(root, m[1]) : listView(root);
+}
+
+window.addEventListener("hashchange", route);
+route();

@@ -1,0 +1,150 @@
+"""The results endpoints over HTTP on an experiment with partial data (running, failed, queued jobs)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+from sqlalchemy import func, select
+
+from service import exports
+from service.app import create_app
+from service.settings import Settings
+from service.store.db import Database
+from service.store.models import Metric
+from test_svc_aggregate import build_known
+
+MISSING = "exp_0000000000000000"
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture
+def exp_id(database: Database, settings: Settings) -> str:
+    return build_known(database, settings)[0]
+
+
+def _png(data: bytes) -> tuple[int, int]:
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    img = Image.open(io.BytesIO(data))
+    img.verify()
+    return img.size
+
+
+def _svg(data: bytes) -> ET.Element:
+    root = ET.fromstring(data)
+    assert root.tag.endswith("svg")
+    return root
+
+
+def test_aggregates_on_partial_data(client: TestClient, exp_id: str) -> None:
+    c = client.get(f"/experiments/{exp_id}/curves", params={"metric": "return", "phase": "adapt"})
+    assert c.status_code == 200, c.text
+    casrl = {m["method"]: m for m in c.json()["methods"]}["casrl"]
+    assert casrl["n"] == [3, 3, 1, 2] and "Student-t" in c.json()["ci"]
+    v = client.get(f"/experiments/{exp_id}/curves", params={"metric": "violation_rate", "include": "finished"})
+    assert {m["method"]: m for m in v.json()["methods"]}["pets"]["seeds_used"] == 0
+    h = client.get(f"/experiments/{exp_id}/heatmap", params={"metric": "return", "method": "casrl", "x": "l", "y": "p_m", "at": "c_m=1"})
+    assert h.status_code == 200, h.text
+    assert h.json()["methods"][0]["mean"] == [[6.0, 6.0], [4.0, 14.0]]
+    default = client.get(f"/experiments/{exp_id}/heatmap").json()  # default axes: the first two varied
+    assert (default["x"]["name"], default["y"]["name"]) == ("l", "p_m") and set(default["fixed"]) == {"c_m"}
+    me = client.get(f"/experiments/{exp_id}/model-error")
+    assert me.status_code == 200 and {m["method"] for m in me.json()["methods"]} == {"casrl", "pets"}
+    s = client.get(f"/experiments/{exp_id}/summary", params={"window": 0.25})
+    assert s.status_code == 200
+    row = {m["method"]: m for m in s.json()["methods"]}["casrl"]
+    assert row["final_return"]["mean"] == 5.0 and set(s.json()["definitions"]) >= {"final_return", "early_violation_rate"}
+
+
+def test_bad_requests_name_the_problem(client: TestClient, exp_id: str) -> None:
+    for path in ("curves", "heatmap", "model-error", "summary", "curves.png", "heatmap.svg", "metrics.csv", "events"):
+        assert client.get(f"/experiments/{MISSING}/{path}").status_code == 404, path
+    r = client.get(f"/experiments/{exp_id}/heatmap", params={"at": "c_m=0.5"})
+    assert r.status_code == 422 and "not on the grid" in r.json()["detail"]
+    assert client.get(f"/experiments/{exp_id}/heatmap", params={"x": "nope"}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/heatmap", params={"x": "l", "y": "l"}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/heatmap", params={"at": "c_m"}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/curves", params={"phase": "warmup"}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/curves", params={"method": "zzz"}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/summary", params={"window": 0}).status_code == 422
+    assert client.get(f"/experiments/{exp_id}/curves.gif").status_code == 422
+    assert client.get(f"/experiments/{exp_id}/metrics.xlsx").status_code == 422
+
+
+def test_figures_are_valid_png_and_svg(client: TestClient, exp_id: str) -> None:
+    for name, params in (("curves", {}), ("heatmap", {"at": "c_m=1"}), ("model-error", {})):
+        png = client.get(f"/experiments/{exp_id}/{name}.png", params=params)
+        assert png.status_code == 200 and png.headers["content-type"] == "image/png", png.text[:200]
+        w, h = _png(png.content)
+        assert w > 400 and h > 200
+        svg = client.get(f"/experiments/{exp_id}/{name}.svg", params=params)
+        assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+        root = _svg(svg.content)
+        assert len(list(root.iter())) > 50  # drawn, not an empty canvas
+    heat = client.get(f"/experiments/{exp_id}/heatmap.svg", params={"at": "c_m=1"}).text
+    assert "casrl" in heat and "pets" in heat  # side by side, one per method
+    curves = client.get(f"/experiments/{exp_id}/curves.svg", params={"metric": "return,violation_rate,mse_safe"}).text
+    assert "violation rate" in curves and "one-step MSE (safe)" in curves
+
+
+def test_figures_of_an_experiment_without_data(client: TestClient, database: Database, settings: Settings) -> None:
+    from service.spec import ExperimentSpec
+    from service.store import jobs as t
+
+    with database.write() as s:
+        exp = t.create_experiment(s, ExperimentSpec.model_validate({"env": "cartpole", "methods": ["pets"]}), settings).experiment
+    for name in ("curves", "heatmap", "model-error"):
+        _png(client.get(f"/experiments/{exp.id}/{name}.png").content)
+    assert client.get(f"/experiments/{exp.id}/curves").json()["methods"][0]["n"] == []
+
+
+def test_exports_stream_every_metric_row(client: TestClient, exp_id: str, database: Database) -> None:
+    with database.read() as s:
+        stored = s.scalar(select(func.count()).select_from(Metric)) or 0
+    r = client.get(f"/experiments/{exp_id}/metrics.csv")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    assert f'filename="{exp_id}-metrics.csv"' in r.headers["content-disposition"]
+    rows = list(csv.DictReader(io.StringIO(r.text)))
+    assert len(rows) == stored > 0 and list(rows[0]) == list(exports.COLUMNS)
+    ret = [row for row in rows if row["method"] == "casrl" and row["seed"] == "1" and row["phase"] == "adapt" and row["name"] == "return"]
+    assert [(row["episode"], row["value"]) for row in ret] == [("0", "3.0"), ("1", "4.0"), ("3", "6.0")]
+    assert any(row["value"] == "" for row in rows)  # a non-finite value is an empty field
+
+    lines = client.get(f"/experiments/{exp_id}/metrics.jsonl").text.splitlines()
+    assert len(lines) == stored and json.loads(lines[0])["job_id"].startswith("job_")
+
+    import pyarrow.parquet as pq
+
+    p = client.get(f"/experiments/{exp_id}/metrics.parquet")
+    assert p.status_code == 200 and p.content[:4] == b"PAR1"
+    table = pq.read_table(io.BytesIO(p.content))
+    assert table.num_rows == stored and table.column_names == list(exports.COLUMNS)
+    assert table.column("value").null_count == sum(row["value"] == "" for row in rows)
+
+
+def test_exports_are_produced_in_batches(exp_id: str, database: Database) -> None:
+    chunks = list(exports.csv_stream(database, exp_id, batch=4))
+    assert len(chunks) > 10  # one chunk per batch of 4 rows, never the whole set at once
+    rows = sum(len(batch) for batch in exports._batches(database, exp_id, 1000))
+    assert b"".join(chunks).decode().count("\n") == 1 + rows
+    parts = list(exports.parquet_stream(database, exp_id, batch=10))
+    assert len(parts) > 3 and parts[0][:4] == b"PAR1"
+
+
+def test_the_openapi_document_lists_the_results(client: TestClient) -> None:
+    paths = client.get("/openapi.json").json()["paths"]
+    for path in ("curves", "curves.{fmt}", "heatmap", "heatmap.{fmt}", "model-error", "model-error.{fmt}", "summary",
+                 "metrics.{fmt}", "events"):
+        assert f"/experiments/{{experiment_id}}/{path}" in paths, path
+    assert "/" not in paths  # the dashboard is a page, not an API operation
