@@ -100,7 +100,7 @@ class CASRL(ModelBasedMethod):
         z = self.g.sample_z(ctx, E * M, generator=self.dev_gen)  # one z per particle, held over the horizon
         noise = self.cfg.anp.sample_noise
         std = self.h.out_norm.std
-        view = self.planning_view()
+        view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
         decode = self.g.planning_decoder(ctx, z, self.planner.compute_dtype)
 
         def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:

@@ -65,17 +65,15 @@ class ModelBasedMethod(Method):
             return states, xn
         mean, logvar = (view or self.h.forward_normalized)(xn)
         eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
-        # mean + exp(logvar / 2) * eps, de-standardised; in place on the fresh logvar tensor
+        # mean + exp(logvar / 2) * eps, de-standardised: the same ops in the same order as
+        # out_norm.denormalize(mean + exp(0.5 * logvar) * eps), in place on one temporary
         delta = logvar.mul(0.5).exp_().mul_(eps).add_(mean)
         delta = delta.mul_(self.h.out_norm.std).add_(self.h.out_norm.mean)
         return states + delta, xn
 
-    def planning_view(self) -> PlanningEnsemble | None:
-        return self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
-
     def h_step(self) -> StepFn:
         """The ensemble alone, on learned and prior rows together (:class:`JointStep`)."""
-        view = self.planning_view()
+        view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
 
         def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
             return self.ensemble_step(both, act, view)[0]

@@ -5,6 +5,9 @@ Members are stacked into ``(E, in, out)`` weight tensors so the whole ensemble i
 over members.  Each member predicts a diagonal Gaussian over the *standardised state
 change*; bootstrapped minibatches give the members their diversity (epistemic
 uncertainty), the predicted variance carries the aleatoric part.
+
+The planner does not call the module itself: :class:`PlanningEnsemble` snapshots the
+weights once per control step in the compute dtype (bf16 on AMX CPUs), see there.
 """
 
 from __future__ import annotations
@@ -222,7 +225,7 @@ class PlanningEnsemble:
             if self.fused:
                 # per member (out, in) weights; fp32 biases are added to the fp32 accumulator
                 self.per_member = [
-                    [(l.weight[e].t().contiguous().to(dtype), l.bias[e, 0].detach().float().contiguous()) for l in layers]
+                    [(l.weight[e].detach().t().contiguous().to(dtype), l.bias[e, 0].detach().float().contiguous()) for l in layers]
                     for e in range(self.members)
                 ]
             else:

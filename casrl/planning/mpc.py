@@ -73,8 +73,10 @@ def keep_freed_memory_in_heap() -> bool:
     default glibc serves blocks above a moving threshold with fresh ``mmap``s and trims
     the heap top back to the OS, so those tensors page-fault in again at every step
     (measured: ~250,000 minor faults per control step, 20-40 % of its time, more in VMs).
-    Raising the mmap and trim thresholds keeps the memory in the heap for reuse; it costs
-    nothing but a resident heap at its high-water mark.  No effect off glibc.
+    Raising the mmap (32 MB) and trim (1 GB) thresholds keeps that memory in the heap
+    for reuse; the price is a resident heap at its high-water mark.  The setting is
+    process-wide, made only by planners with batches large enough to matter; no effect
+    off glibc.
     """
     global _MALLOC_TUNED
     if _MALLOC_TUNED or not sys.platform.startswith("linux"):

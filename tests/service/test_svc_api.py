@@ -63,6 +63,7 @@ def test_idempotency_key_returns_the_same_experiment(client: TestClient, api_set
 def test_writes_need_a_key_reads_do_not(client: TestClient) -> None:
     assert client.post("/experiments", json=SPEC).status_code == 401
     assert client.post("/experiments", json=SPEC, headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert client.post("/experiments", json=SPEC, headers={"X-API-Key": "wrong"}).status_code == 401
     r = client.post("/experiments", json=SPEC, headers={"X-API-Key": KEY})
     assert r.status_code == 201
     exp_id, job_id = r.json()["id"], r.json()["jobs"][0]["id"]
