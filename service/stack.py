@@ -167,6 +167,12 @@ def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[s
     """Runs the stack until Ctrl-C, or, with ``then``, until ``then(api_url)`` returns."""
     stack = Stack(settings, workers=workers, port=port)
     code = 0
+
+    def _terminate(signum: int, frame: object) -> None:
+        # without this, SIGTERM ends the process before `finally` and orphans the children
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         stack.start()
         print(f"casrl up: API {stack.api_url}  workers {workers}  data {Path(settings.data_dir).resolve()}", flush=True)
@@ -176,6 +182,8 @@ def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[s
             print("Ctrl-C stops everything.", flush=True)
             stack.wait()
     finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second TERM must not interrupt the clean-up
         stack.stop()
+        signal.signal(signal.SIGTERM, previous)
         print("casrl up: stopped", flush=True)
     return code

@@ -282,8 +282,8 @@ def test_h_step_float32_is_exact_and_plan_is_unchanged():
 def test_malloc_tuning_is_idempotent_and_harmless():
     first = keep_freed_memory_in_heap()
     assert keep_freed_memory_in_heap() == first
-    planner = MPCPlanner(_PointTask(), CEMConfig(population=10, elites=2, iterations=1), PlannerConfig(horizon=2, particles=1),
-                         torch.Generator().manual_seed(0), 1, torch.device("cpu"))
+    planner = MPCPlanner(_PointTask(), CEMConfig(population=10, elites=2, iterations=1),
+                         PlannerConfig(horizon=2, particles=1), torch.Generator().manual_seed(0), 1, torch.device("cpu"))
     assert planner.compute_dtype == torch.float32  # tiny batches stay in float32 under "auto"
 
 

@@ -225,7 +225,8 @@ class PlanningEnsemble:
             if self.fused:
                 # per member (out, in) weights; fp32 biases are added to the fp32 accumulator
                 self.per_member = [
-                    [(l.weight[e].detach().t().contiguous().to(dtype), l.bias[e, 0].detach().float().contiguous()) for l in layers]
+                    [(lin.weight[e].detach().t().contiguous().to(dtype), lin.bias[e, 0].detach().float().contiguous())
+                     for lin in layers]
                     for e in range(self.members)
                 ]
             else:

@@ -41,8 +41,9 @@ class JointStep:
     ``fn(both, act, m)``: ``both`` is ``(E, R, D)`` with the ``m`` learned rows of each
     member first and, when a prior rollout runs, its ``m`` prior rows after them
     (``R = 2m``); ``act`` is ``(E, R, A)``; returns the next ``(E, R, D)`` states in a
-    new tensor (``both`` is still read afterwards, by the reward).  The step manages its own precision (``handles_dtype``), so the planner does not wrap it
-    in autocast.  Calling it like a plain :class:`StepFn` also works (with a ``cat``).
+    new tensor (``both`` is still read afterwards, by the reward).  The step manages its
+    own precision (``handles_dtype``), so the planner does not wrap it in autocast.
+    Calling it like a plain :class:`StepFn` also works (with a ``cat``).
     """
 
     handles_dtype = True
