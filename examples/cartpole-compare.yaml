@@ -1,5 +1,5 @@
 # Every method on the swing-up cart-pole, 3 seeds, one episode budget (docs/results.md).
-# A reduced planner (population 50, 5 particles, horizon 15) and 3 adaptive episodes keep
+# A reduced planner (population 40, 5 particles, horizon 15) and 2 adaptive episodes keep
 # 21 jobs within about half an hour on 2 cores: a first comparison, not the paper's budget.
 #   casrl up --workers 2 --submit examples/cartpole-compare.yaml
 name: cartpole-compare
@@ -14,17 +14,17 @@ methods:
   - name: pcpo
 seeds: 3
 preset: paper
-episodes: 3
+episodes: 2
 overrides:
-  cem.population: 50
-  cem.elites: 5
+  cem.population: 40
+  cem.elites: 4
   cem.iterations: 3
   planner.particles: 5
   planner.horizon: 15
-  pretrain.random_episodes: 12
+  pretrain.random_episodes: 10
   pretrain.mpc_episodes: 1
-  ensemble.max_grad_steps: 1500
+  ensemble.max_grad_steps: 1000
   anp.sample_noise: false
-grid: {size: {l: 2, p_m: 1, c_m: 2}, episodes_per_cell: 1}
+grid: {size: {l: 2, p_m: 1, c_m: 1}, episodes_per_cell: 1}
 resources: {device: cpu, threads: 1}
 priority: normal

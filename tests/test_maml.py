@@ -8,7 +8,8 @@ import torch
 from casrl import RunSpec, run
 from casrl.checkpoint import MemoryCheckpointStore
 from casrl.models.meta import MetaDynamics, sample_task_windows
-from casrl.sinks import METRIC_NAMES, TIMING_METRICS, ListSink
+from casrl.sinks import METRIC_NAMES, ListSink
+from resume_helpers import assert_same_numbers
 
 TRAIN_TAUS = (-1.0, 1.0)
 SHIFTED_TAUS = (-1.6, -1.3, 1.3, 1.6)  # outside the meta-training range
@@ -74,19 +75,8 @@ def _spec() -> RunSpec:
     return RunSpec(env="cartpole", method="maml", seed=3, preset="smoke", overrides=TINY)
 
 
-def _numbers(records):
-    return [
-        (r["phase"], r["episode"], r["cell"], {k: v for k, v in r["metrics"].items() if k not in TIMING_METRICS})
-        for r in records
-    ]
 
 
-def _same(a, b):
-    assert len(a) == len(b)
-    for (pa, ea, ca, ma), (pb, eb, cb, mb) in zip(a, b):
-        assert (pa, ea, ca) == (pb, eb, cb) and ma.keys() == mb.keys()
-        for k in ma:
-            assert (math.isnan(ma[k]) and math.isnan(mb[k])) or ma[k] == mb[k], (pa, ea, k, ma[k], mb[k])
 
 
 @pytest.fixture(scope="module")
@@ -117,4 +107,4 @@ def test_resume_from_a_middle_checkpoint_is_bit_identical(full_run):
         resumed.blobs = {k: store.blobs[k]}
         sink = ListSink()
         assert run(_spec(), sink, resumed)["resumed_from"] == k
-        _same(_numbers(sink.records), _numbers(records[k:]))
+        assert_same_numbers(sink.records, records[k:])

@@ -1,27 +1,18 @@
 """Every registered method: the same life cycle, the same metrics, exact resume."""
 
-import math
 
 import pytest
 
 from casrl import RunSpec, available_methods, run
 from casrl.checkpoint import MemoryCheckpointStore
-from casrl.sinks import METRIC_NAMES, TIMING_METRICS, ListSink
+from casrl.sinks import METRIC_NAMES, ListSink
+from resume_helpers import assert_same_numbers
 
 TINY = {"env.episode_steps": 10, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 1}, "adapt_episodes": 3}
 
 
-def _numbers(records):
-    return [(r["phase"], r["episode"], r["cell"], {k: v for k, v in r["metrics"].items() if k not in TIMING_METRICS})
-            for r in records]
 
 
-def _assert_same(a, b):
-    assert [x[:3] for x in a] == [x[:3] for x in b]
-    for (_, _, _, ma), (_, _, _, mb) in zip(a, b):
-        assert ma.keys() == mb.keys()
-        for k in ma:
-            assert (math.isnan(ma[k]) and math.isnan(mb[k])) or ma[k] == mb[k], k
 
 
 @pytest.mark.parametrize("method", available_methods())
@@ -42,7 +33,7 @@ def test_method_smoke_schema_and_exact_resume(method):
     resumed.blobs = {k: store.blobs[k]}
     sink2 = ListSink()
     run(spec, sink2, resumed)
-    _assert_same(_numbers(sink2.records), _numbers(sink.records[k:]))
+    assert_same_numbers(sink2.records, sink.records[k:])
 
 
 FEEDING_TINY = {"env.episode_steps": 5, "eval.grid_size": 1, "adapt_episodes": 2,

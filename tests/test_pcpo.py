@@ -14,7 +14,8 @@ from casrl.envs.task import TaskSpec
 from casrl.methods.pcpo import PCPO
 from casrl.methods.pcpo_update import conjugate_gradient, gae, line_search, pcpo_step
 from casrl.run import EpisodePlan, run_episode
-from casrl.sinks import METRIC_NAMES, TIMING_METRICS, ListSink
+from casrl.sinks import METRIC_NAMES, ListSink
+from resume_helpers import assert_same_numbers
 
 # ---- the update on a quadratic reward with a linear cost ----------------------------
 N = 6
@@ -176,19 +177,8 @@ def _spec() -> RunSpec:
     return RunSpec(env="cartpole", method="pcpo", seed=3, preset="smoke", overrides=TINY)
 
 
-def _numbers(records):
-    return [
-        (r["phase"], r["episode"], r["cell"], {k: v for k, v in r["metrics"].items() if k not in TIMING_METRICS})
-        for r in records
-    ]
 
 
-def _same(a, b):
-    assert len(a) == len(b)
-    for (pa, ea, ca, ma), (pb, eb, cb, mb) in zip(a, b):
-        assert (pa, ea, ca) == (pb, eb, cb) and ma.keys() == mb.keys()
-        for k in ma:
-            assert (math.isnan(ma[k]) and math.isnan(mb[k])) or ma[k] == mb[k], (pa, ea, k, ma[k], mb[k])
 
 
 @pytest.fixture(scope="module")
@@ -218,4 +208,4 @@ def test_resume_from_a_middle_checkpoint_is_bit_identical(full_run):
         resumed.blobs = {k: store.blobs[k]}
         sink = ListSink()
         assert run(_spec(), sink, resumed)["resumed_from"] == k
-        _same(_numbers(sink.records), _numbers(records[k:]))
+        assert_same_numbers(sink.records, records[k:])

@@ -9,7 +9,8 @@ import pytest
 
 from casrl import RunSpec, RunStopped, run
 from casrl.checkpoint import DirectoryCheckpointStore, MemoryCheckpointStore
-from casrl.sinks import METRIC_NAMES, TIMING_METRICS, ListSink
+from casrl.sinks import METRIC_NAMES, ListSink
+from resume_helpers import assert_same_numbers
 
 TINY = {
     "env.episode_steps": 12,
@@ -22,20 +23,8 @@ def _spec(**kw) -> RunSpec:
     return RunSpec(env="cartpole", method="casrl", seed=3, preset="smoke", overrides={**TINY, **kw.pop("overrides", {})}, **kw)
 
 
-def _numbers(records):
-    return [
-        (r["phase"], r["episode"], r["cell"], {k: v for k, v in r["metrics"].items() if k not in TIMING_METRICS})
-        for r in records
-    ]
 
 
-def _same(a, b):
-    assert len(a) == len(b)
-    for (pa, ea, ca, ma), (pb, eb, cb, mb) in zip(a, b):
-        assert (pa, ea, ca) == (pb, eb, cb)
-        assert ma.keys() == mb.keys()
-        for k in ma:
-            assert (math.isnan(ma[k]) and math.isnan(mb[k])) or ma[k] == mb[k], (pa, ea, k, ma[k], mb[k])
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +59,7 @@ def test_smoke_run_emits_every_metric_in_every_phase(full_run):
 def test_same_seed_same_numbers(full_run):
     sink = ListSink()
     run(_spec(), sink, MemoryCheckpointStore())
-    _same(_numbers(sink.records), _numbers(full_run[0]))
+    assert_same_numbers(sink.records, full_run[0])
 
 
 def test_resume_from_any_checkpoint_matches_the_uninterrupted_run(full_run):
@@ -81,7 +70,7 @@ def test_resume_from_any_checkpoint_matches_the_uninterrupted_run(full_run):
         sink = ListSink()
         summary = run(_spec(), sink, resumed)
         assert summary["resumed_from"] == k
-        _same(_numbers(sink.records), _numbers(records[k:]))
+        assert_same_numbers(sink.records, records[k:])
 
 
 def test_stop_mid_episode_then_resume(full_run):
@@ -97,7 +86,7 @@ def test_stop_mid_episode_then_resume(full_run):
         run(_spec(), sink, store, should_stop=should_stop)
     assert max(store.blobs) == 4 and len(sink.records) == 4  # nothing partial was written
     run(_spec(), sink, store)
-    _same(_numbers(sink.records), _numbers(records))
+    assert_same_numbers(sink.records, records)
 
 
 def test_resume_refuses_a_different_configuration(full_run):

@@ -12,7 +12,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
 
 from casrl.buffer import Episode, EpisodicReplay
 from casrl.methods.model_based import ModelBasedMethod

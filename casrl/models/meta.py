@@ -22,13 +22,13 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
+from casrl.models.mlp import mlp
 from casrl.models.normalizer import Normalizer
 
 __all__ = ["MetaDynamics", "Params", "sample_task_windows"]
 
 Params = dict[str, Tensor]
 
-_ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 class MetaDynamics(nn.Module):
@@ -41,15 +41,7 @@ class MetaDynamics(nn.Module):
 
     def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int] = (128, 128), activation: str = "silu") -> None:
         super().__init__()
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
-        dims = [in_dim, *hidden, out_dim]
-        layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-            layers.append(nn.Linear(a, b))
-            if i < len(dims) - 2:
-                layers.append(_ACTIVATIONS[activation]())
-        self.net = nn.Sequential(*layers)
+        self.net = mlp(in_dim, out_dim, hidden, activation)
         self.in_dim, self.out_dim = in_dim, out_dim
         self.in_norm = Normalizer(in_dim)
         self.out_norm = Normalizer(out_dim)

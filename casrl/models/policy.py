@@ -15,23 +15,17 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from casrl.models.mlp import mlp as plain_mlp
+
 __all__ = ["GaussianPolicy", "ValueNet", "mlp"]
 
-_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "silu": nn.SiLU}
 
 
 def mlp(
     in_dim: int, out_dim: int, hidden: Sequence[int], activation: str = "tanh", out_scale: float = 1.0
 ) -> nn.Sequential:
     """An MLP whose last layer is scaled by ``out_scale`` (0.01 gives a near-zero initial policy mean)."""
-    if activation not in _ACTIVATIONS:
-        raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
-    dims = [in_dim, *hidden, out_dim]
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-        layers.append(nn.Linear(a, b))
-        if i < len(dims) - 2:
-            layers.append(_ACTIVATIONS[activation]())
+    layers = list(plain_mlp(in_dim, out_dim, hidden, activation))
     last = layers[-1]
     assert isinstance(last, nn.Linear)
     with torch.no_grad():
