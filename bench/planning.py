@@ -17,6 +17,7 @@ pass, g's query MLP, its cross-attention, its decoder MLP, and everything else
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -102,9 +103,9 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
     env = make_env(env_name)
     m = method_class(method)(cfg, task, torch.device("cpu"), 0)
     # pretend the models are trained so the full h + g path (with prior rollout) runs
-    m.h_trained = True
-    if hasattr(m, "g_ready"):
-        m.g_ready = True
+    for flag in ("h_trained", "g_ready", "trained"):
+        if hasattr(m, flag):
+            setattr(m, flag, True)
     obs, _ = env.reset(seed=0)
     m.begin_episode("adapt")
     for _ in range(cfg.planner.context_size):  # a full context of real transitions
@@ -112,8 +113,6 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
         nobs, *_ = env.step(a)
         m.observe(obs, a, nobs, False)
         obs = nobs
-        if len(m._ctx_obs) >= cfg.planner.context_size:
-            break
     m.act(obs, "adapt")  # warm-up (allocations, kernel selection)
     times, cpu = [], []
     for _ in range(steps):
@@ -123,19 +122,20 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
         cpu.append(time.process_time() - c0)
     ms = 1000 * float(np.median(times))
     totals: dict[str, float] = defaultdict(float)
-    with timed_components(totals):
+    with timed_components(totals) if method.startswith("casrl") else contextlib.nullcontext():
         t0 = time.perf_counter()
         m.act(obs, "adapt")
         total = time.perf_counter() - t0
     breakdown = {k: round(1000 * totals[k], 1) for _, _, k in COMPONENTS}
     breakdown["other"] = round(1000 * total - sum(breakdown.values()), 1)
-    flops = planner_flops(cfg, m.in_dim, task.obs_dim)
+    # the FLOP model counts h on learned + prior rows and g on learned rows: the CASRL family
+    flops = planner_flops(cfg, m.in_dim, task.obs_dim) if method.startswith("casrl") and method != "casrl-no-prior" else None
     return {
         "env": env_name, "method": method, "threads": threads, "dtype": dtype,
         "compute_dtype": str(m.planner.compute_dtype).replace("torch.", ""),
         "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
         "cpu_ms_per_step_median": round(1000 * float(np.median(cpu)), 1),
-        "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1),
+        "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1) if flops else None,
         "breakdown_ms": breakdown,
     }
 
@@ -146,6 +146,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"])
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--methods", nargs="+", default=["casrl"],
+                    help="model-based methods to time, e.g. casrl casrl-no-prior pets maml")
     args = ap.parse_args()
     print(f"config: {REFERENCE} env={args.env}")
     print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, torch {torch.__version__}")
@@ -153,13 +155,15 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         base = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
-        for dtype in args.dtype:
-            r = bench(args.env, threads, dtype, args.steps)
-            r["matmul_gflops_same_dtype"] = round(base[r["compute_dtype"]], 1)
-            r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
-            print(r)
-            results.append(r)
-    best2 = min((r["ms_per_step_median"] for r in results if r["threads"] == 2), default=None)
+        for method in args.methods:
+            for dtype in args.dtype:
+                r = bench(args.env, threads, dtype, args.steps, method=method)
+                r["matmul_gflops_same_dtype"] = round(base[r["compute_dtype"]], 1)
+                if r["achieved_gflops"] is not None:
+                    r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
+                print(r)
+                results.append(r)
+    best2 = min((r["ms_per_step_median"] for r in results if r["threads"] == 2 and r["method"] == "casrl"), default=None)
     print(json.dumps({"benchmark": "planning", "target_ms_2_threads": 150, "best_ms_2_threads": best2, "results": results}))
 
 
