@@ -324,11 +324,12 @@ def up(
     _logging()
     then = None
     if submit_spec is not None:
-        then = lambda api_url: _submit_and_wait(submit_spec, api_url)  # noqa: E731
-    raise typer.Exit(run_stack(_settings(data_dir=data_dir), workers=workers, port=port, then=then))
+        then = lambda api_url: _submit_and_wait(submit_spec, api_url, settings)  # noqa: E731
+    settings = _settings(data_dir=data_dir)
+    raise typer.Exit(run_stack(settings, workers=workers, port=port, then=then))
 
 
-def _submit_and_wait(spec: Path, api_url: str) -> int:
+def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
     """``casrl up --submit``: the one-line demo from a fresh clone."""
     import yaml
 
@@ -339,7 +340,6 @@ def _submit_and_wait(spec: Path, api_url: str) -> int:
     console.print(f"experiment [bold]{exp['id']}[/bold]: {exp['job_count']} jobs")
     final = wait_for(client, exp["id"])
     Console().print(summary_table(client.jobs(exp["id"])))
-    settings = Settings()
     console.print(f"status: {final['progress']['status']}")
     console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
     console.print(f"metrics per job: {api_url}/jobs/<job id>/metrics (while the stack runs: casrl up)")
