@@ -125,13 +125,7 @@ def test_planning_decoder_empty_and_masked_contexts_fall_back_exactly():
 class _PointTask(TaskSpec):
     name, obs_dim, act_dim, episode_steps, max_abs_reward = "point", 2, 2, 10, 2.0
 
-    @property
-    def action_low(self):
-        return -torch.ones(2)
-
-    @property
-    def action_high(self):
-        return torch.ones(2)
+    _low, _high = -torch.ones(2), torch.ones(2)
 
     def reward(self, obs, act, next_obs):
         return -torch.linalg.norm(next_obs, dim=-1) + 0.01 * obs[..., 0]

@@ -369,19 +369,6 @@ class CartPoleTask(TaskSpec):
         self._low = torch.tensor([-1.0])
         self._high = torch.tensor([1.0])
 
-    @property
-    def action_low(self) -> torch.Tensor:
-        return self._low.clone()
-
-    @property
-    def action_high(self) -> torch.Tensor:
-        return self._high.clone()
-
-    @staticmethod
-    def _float(obs: torch.Tensor) -> torch.Tensor:
-        obs = torch.as_tensor(obs)
-        return obs if obs.is_floating_point() else obs.to(torch.float32)
-
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """``[x, xd, cos th, sin th, thd]``: continuous in the angle, for the models."""
         obs = self._float(obs)

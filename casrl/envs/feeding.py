@@ -402,19 +402,6 @@ class FeedingTask(TaskSpec):
         self._low = -torch.ones(ACT_DIM)
         self._high = torch.ones(ACT_DIM)
 
-    @property
-    def action_low(self) -> torch.Tensor:
-        return self._low.clone()
-
-    @property
-    def action_high(self) -> torch.Tensor:
-        return self._high.clone()
-
-    @staticmethod
-    def _float(x: torch.Tensor) -> torch.Tensor:
-        x = torch.as_tensor(x)
-        return x if x.is_floating_point() else x.to(torch.float32)
-
     def reward(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         next_obs, act = self._float(next_obs), self._float(act)
         return -torch.linalg.vector_norm(next_obs[..., 6:9], dim=-1) - ACTION_COST * torch.linalg.vector_norm(

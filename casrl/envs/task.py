@@ -28,13 +28,23 @@ class TaskSpec(ABC):
     #: an upper bound on |r| per step; the planner's lambda must be >= max|r| * horizon
     max_abs_reward: float
 
-    @property
-    @abstractmethod
-    def action_low(self) -> torch.Tensor: ...
+    #: the action box; subclasses set these (or override the properties)
+    _low: torch.Tensor
+    _high: torch.Tensor
 
     @property
-    @abstractmethod
-    def action_high(self) -> torch.Tensor: ...
+    def action_low(self) -> torch.Tensor:
+        return self._low.clone()
+
+    @property
+    def action_high(self) -> torch.Tensor:
+        return self._high.clone()
+
+    @staticmethod
+    def _float(x: torch.Tensor) -> torch.Tensor:
+        """Accept integer or numpy input from callers; planners pass float tensors already."""
+        x = torch.as_tensor(x)
+        return x if x.is_floating_point() else x.to(torch.float32)
 
     @property
     def feature_dim(self) -> int:
