@@ -159,3 +159,38 @@ def test_casrl_up_runs_everything_and_ctrl_c_stops_it(tmp_path: Path) -> None:
     time.sleep(0.5)
     assert not [p for p in descendants if _alive(p)], out[-3000:]
     assert "stopped" in out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_sigterm_during_up_submit_stops_every_child(tmp_path: Path) -> None:
+    # no worker: the submitted job stays queued, so `up --submit` is still waiting when TERM arrives
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"env": "cartpole", "methods": ["casrl"], "seeds": 1, "episodes": 1, "overrides": TINY}))
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
+    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)})
+    up = subprocess.Popen([sys.executable, "-m", "service.cli", "up", "--workers", "0", "--port", str(port),
+                           "--submit", str(spec)], cwd=tmp_path, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: (tmp_path / "casrl-data" / "casrl.db").exists() and _healthy(port), timeout=90,
+                   interval=0.3, what="casrl up to be serving")
+        descendants = _children(up.pid)
+        assert descendants  # the embedded redis and the API
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=60) != 0
+    finally:
+        if up.poll() is None:
+            up.kill()
+        out = up.stdout.read() if up.stdout else ""
+    time.sleep(0.5)
+    assert not [p for p in descendants if _alive(p)], out[-3000:]
+    assert "stopped" in out
+
+
+def _healthy(port: int) -> bool:
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False
