@@ -416,7 +416,7 @@ class PlanningDecoder:
         device = z.device
         fused = fused_linear_available(dtype, device)
         fold = dtype != torch.float32
-        heads, dk = model.heads, model.dk
+        heads = model.heads
         with torch.no_grad():
             query = _linear_chain(model.query_mlp)
             wq, bq = model.w_q.weight.detach(), model.w_q.bias.detach()
