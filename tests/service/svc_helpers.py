@@ -4,6 +4,7 @@ so that this folder never shadows the real ``service`` package)."""
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -96,3 +97,10 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> str:
             proc.wait()
     out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
     return out
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -27,7 +27,7 @@ from service.app import create_app
 from service.settings import Settings
 from service.store import db as dbmod
 from service.store.db import migrate
-from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until
+from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until, free_port
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -46,12 +46,6 @@ SPEC = {
 }
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,15 +19,11 @@ import yaml
 from service.app import create_app
 from service.server import effective_host
 from service.settings import Settings
-from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until
+from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until, free_port
 
 KEY = "k-http"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
@@ -127,11 +122,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.timeout(240)
 def test_casrl_up_runs_everything_and_ctrl_c_stops_it(tmp_path: Path) -> None:
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
-    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
-                "PYTHONPATH": str(ROOT)})
-    up = subprocess.Popen([sys.executable, "-m", "service.cli", "up", "--workers", "1", "--port", str(port)],
-                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = _spawn_up(tmp_path, "--workers", "1", "--port", str(port))
     url = f"http://127.0.0.1:{port}"
     try:
         def healthy() -> bool:
@@ -153,12 +144,8 @@ def test_casrl_up_runs_everything_and_ctrl_c_stops_it(tmp_path: Path) -> None:
         up.send_signal(signal.SIGINT)  # Ctrl-C
         assert up.wait(timeout=90) == 0
     finally:
-        if up.poll() is None:
-            up.kill()
-        out = up.stdout.read() if up.stdout else ""
-    time.sleep(0.5)
-    assert not [p for p in descendants if _alive(p)], out[-3000:]
-    assert "stopped" in out
+        out = _reap(up)
+    _assert_all_stopped(descendants, out)
 
 
 @pytest.mark.slow
@@ -168,11 +155,7 @@ def test_sigterm_during_up_submit_stops_every_child(tmp_path: Path) -> None:
     spec = tmp_path / "spec.yaml"
     spec.write_text(yaml.safe_dump({"env": "cartpole", "methods": ["casrl"], "seeds": 1, "episodes": 1, "overrides": TINY}))
     port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
-    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)})
-    up = subprocess.Popen([sys.executable, "-m", "service.cli", "up", "--workers", "0", "--port", str(port),
-                           "--submit", str(spec)], cwd=tmp_path, env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = _spawn_up(tmp_path, "--workers", "0", "--port", str(port), "--submit", str(spec))
     try:
         wait_until(lambda: (tmp_path / "casrl-data" / "casrl.db").exists() and _healthy(port), timeout=90,
                    interval=0.3, what="casrl up to be serving")
@@ -181,12 +164,8 @@ def test_sigterm_during_up_submit_stops_every_child(tmp_path: Path) -> None:
         up.send_signal(signal.SIGTERM)
         assert up.wait(timeout=60) != 0
     finally:
-        if up.poll() is None:
-            up.kill()
-        out = up.stdout.read() if up.stdout else ""
-    time.sleep(0.5)
-    assert not [p for p in descendants if _alive(p)], out[-3000:]
-    assert "stopped" in out
+        out = _reap(up)
+    _assert_all_stopped(descendants, out)
 
 
 def _healthy(port: int) -> bool:
@@ -194,3 +173,24 @@ def _healthy(port: int) -> bool:
         return httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+def _spawn_up(cwd: Path, *args: str) -> subprocess.Popen:
+    """``casrl up ARGS`` in ``cwd`` with an unreachable REDIS_URL, so it starts its embedded Redis."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
+    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
+                "PYTHONPATH": str(ROOT)})
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "up", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _reap(up: subprocess.Popen) -> str:
+    if up.poll() is None:
+        up.kill()
+    return up.stdout.read() if up.stdout else ""
+
+
+def _assert_all_stopped(descendants: list[int], out: str) -> None:
+    time.sleep(0.5)
+    assert not [p for p in descendants if _alive(p)], out[-3000:]
+    assert "stopped" in out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -20,15 +19,11 @@ from service.sse_client import Event, follow, parse_sse
 from service.store import jobs as t
 from service.store.db import Database
 from service.store.records import write_records
-from svc_helpers import wait_until
+from svc_helpers import wait_until, free_port
 
 pytestmark = pytest.mark.timeout(90)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Server:
