@@ -74,6 +74,37 @@ class Method(ABC):
         self.np_rng.bit_generator.state = state["np_rng"]
 
 
+class ContextRecorder:
+    """The current episode's transitions, kept for the models that condition on them.
+
+    Mixed into the model-based methods: CASRL encodes them as the ANP context, MAML
+    adapts on the last M of them.  ``reset_context`` starts a new episode.
+    """
+
+    np_rng: np.random.Generator
+    task: TaskSpec
+
+    def reset_context(self) -> None:
+        self._ctx_obs: list[np.ndarray] = []
+        self._ctx_act: list[np.ndarray] = []
+        self._ctx_next: list[np.ndarray] = []
+
+    def observe(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, unsafe: bool) -> None:
+        self._ctx_obs.append(np.asarray(obs, dtype=np.float32))
+        self._ctx_act.append(np.asarray(action, dtype=np.float32))
+        self._ctx_next.append(np.asarray(next_obs, dtype=np.float32))
+
+    def recent_context(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The last ``n`` transitions as ``(obs, act, next_obs)`` tensors, or None when there are none."""
+        if not self._ctx_obs or n <= 0:
+            return None
+        return tuple(torch.as_tensor(np.stack(v[-n:])) for v in (self._ctx_obs, self._ctx_act, self._ctx_next))
+
+    def random_action(self) -> np.ndarray:
+        low, high = self.task.action_low.numpy(), self.task.action_high.numpy()
+        return self.np_rng.uniform(low, high).astype(np.float32)
+
+
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, unsafe: torch.Tensor) -> tuple[float, float]:
     """Mean squared error over state dimensions, split into safe and unsafe transitions."""
     err = ((pred - target) ** 2).mean(-1)

@@ -79,14 +79,11 @@ class CASRL(ModelBasedMethod):
 
     # ---- planning -----------------------------------------------------------------
     def context(self) -> ANPContext:
-        n = self.cfg.planner.context_size
-        if not self._ctx_obs or n == 0:
+        recent = self.recent_context(self.cfg.planner.context_size)
+        if recent is None:
             empty = torch.zeros(1, 0, self.in_dim, device=self.device)
             return self.g.encode(empty, torch.zeros(1, 0, self.task.obs_dim, device=self.device))
-        obs = torch.as_tensor(np.stack(self._ctx_obs[-n:]))
-        act = torch.as_tensor(np.stack(self._ctx_act[-n:]))
-        nxt = torch.as_tensor(np.stack(self._ctx_next[-n:]))
-        x, y = self.g_xy(obs, act, nxt)
+        x, y = self.g_xy(*recent)
         return self.g.encode(x[None].to(self.device), y[None].to(self.device))
 
     def learned_step(self, ctx: ANPContext) -> StepFn:

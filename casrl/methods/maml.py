@@ -41,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from casrl.buffer import Episode, EpisodicReplay
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
-from casrl.methods.base import Method, masked_mse
+from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.meta import MetaDynamics, Params, sample_task_windows
 from casrl.planning.mpc import MPCPlanner
 from casrl.planning.rollout import StepFn
@@ -65,7 +65,7 @@ class MAMLConfig(BaseModel):
     eval_chunk: int = Field(64, ge=1, description="vmap chunk over time steps in prediction_errors")
 
 
-class MAML(Method):
+class MAML(ContextRecorder, Method):
     settings_model = MAMLConfig
     name = "maml"
     preset = {
@@ -89,9 +89,7 @@ class MAML(Method):
         self.trained = False
         self.norm_fitted = False
         self.meta_updates = 0
-        self._ctx_obs: list[np.ndarray] = []
-        self._ctx_act: list[np.ndarray] = []
-        self._ctx_next: list[np.ndarray] = []
+        self.reset_context()
 
     # ---- model inputs -------------------------------------------------------------
     def raw_xy(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -114,11 +112,10 @@ class MAML(Method):
     def adapted_params(self) -> Params:
         """One inner step on the current episode's last M transitions (none: the meta-parameters)."""
         params = self.model.detached_params()
-        if not self._ctx_obs:
+        recent = self.recent_context(self.mc.window)
+        if recent is None:
             return params
-        n = self.mc.window
-        obs, act, nxt = (torch.as_tensor(np.stack(v[-n:])) for v in (self._ctx_obs, self._ctx_act, self._ctx_next))
-        xn, yn = self.xy(obs, act, nxt)
+        xn, yn = self.xy(*recent)
         return self.model.adapt(params, xn, yn, None, self.mc.inner_lr)
 
     def model_step(self, params: Params) -> StepFn:
@@ -134,18 +131,9 @@ class MAML(Method):
 
         return step
 
-    def random_action(self) -> np.ndarray:
-        low, high = self.task.action_low.numpy(), self.task.action_high.numpy()
-        return self.np_rng.uniform(low, high).astype(np.float32)
-
     def begin_episode(self, phase: str) -> None:
         self.planner.reset()
-        self._ctx_obs, self._ctx_act, self._ctx_next = [], [], []
-
-    def observe(self, obs, action, next_obs, unsafe) -> None:
-        self._ctx_obs.append(np.asarray(obs, dtype=np.float32))
-        self._ctx_act.append(np.asarray(action, dtype=np.float32))
-        self._ctx_next.append(np.asarray(next_obs, dtype=np.float32))
+        self.reset_context()
 
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
         if phase == "pretrain" and (self.pretrain_episodes_done < self.cfg.pretrain.random_episodes or not self.trained):

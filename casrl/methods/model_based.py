@@ -16,13 +16,13 @@ import torch
 from casrl.buffer import Episode, EpisodicReplay
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
-from casrl.methods.base import Method, masked_mse
+from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
 from casrl.planning.mpc import MPCPlanner
 from casrl.planning.rollout import JointStep, StepFn
 
 
-class ModelBasedMethod(Method):
+class ModelBasedMethod(ContextRecorder, Method):
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
         torch.manual_seed(seed)  # module initialisation below draws from the global RNG
@@ -36,9 +36,7 @@ class ModelBasedMethod(Method):
         self.planner = MPCPlanner(task, cfg.cem, cfg.planner, self.dev_gen, ec.members, device)
         self.pretrain_episodes_done = 0
         self.h_trained = False
-        self._ctx_obs: list[np.ndarray] = []
-        self._ctx_act: list[np.ndarray] = []
-        self._ctx_next: list[np.ndarray] = []
+        self.reset_context()
 
     # ---- model inputs -------------------------------------------------------------
     def model_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
@@ -83,17 +81,7 @@ class ModelBasedMethod(Method):
     # ---- acting -------------------------------------------------------------------
     def begin_episode(self, phase: str) -> None:
         self.planner.reset()
-        self._ctx_obs, self._ctx_act, self._ctx_next = [], [], []
-
-    def observe(self, obs, action, next_obs, unsafe) -> None:
-        self._ctx_obs.append(np.asarray(obs, dtype=np.float32))
-        self._ctx_act.append(np.asarray(action, dtype=np.float32))
-        self._ctx_next.append(np.asarray(next_obs, dtype=np.float32))
-
-    def random_action(self) -> np.ndarray:
-        low = self.task.action_low.numpy()
-        high = self.task.action_high.numpy()
-        return self.np_rng.uniform(low, high).astype(np.float32)
+        self.reset_context()
 
     def pretrain_act(self, obs: np.ndarray) -> np.ndarray:
         """Random episodes first, then MPC on h with every constraint off (T_pre is not safety-critical)."""
