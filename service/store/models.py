@@ -64,6 +64,7 @@ class Job(Base):
         UniqueConstraint("experiment_id", "env", "method", "seed", name="uq_jobs_key"),
         Index("ix_jobs_status_heartbeat", "status", "heartbeat_at"),
         Index("ix_jobs_experiment_method", "experiment_id", "method"),
+        Index("ix_jobs_run_key", "run_key"),
     )
 
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
@@ -73,6 +74,9 @@ class Job(Base):
     method: Mapped[str] = mapped_column(String(64))
     seed: Mapped[int] = mapped_column(BigInteger)
     run_spec: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    #: what the job computes, fixed when it is planned: sha256 of its RunSpec (less device and
+    #: threads) and its resolved configuration (see service.identity); NULL for older rows
+    run_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
     queue: Mapped[str] = mapped_column(String(64))
     timeout_s: Mapped[int] = mapped_column(Integer)
     status: Mapped[str] = mapped_column(String(16), default="queued")
