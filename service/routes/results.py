@@ -191,9 +191,11 @@ def get_summary(
     env: EnvQ = None,
     window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = analysis.DEFAULT_WINDOW,
     include: IncludeQ = "all",
+    versus: Annotated[str | None, Query(pattern=_NAME, description="compare only against this method (as b)")] = None,
 ) -> dict[str, Any]:
-    """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI."""
-    return _run(c, analysis.summary, cache, experiment_id, env=env, window=window, include=include)
+    """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
+    and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n."""
+    return _run(c, analysis.summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
 
 
 # ----------------------------------------------------------------------------- exports
