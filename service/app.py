@@ -8,8 +8,10 @@ died still has its lost jobs detected and re-enqueued.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
@@ -30,6 +32,21 @@ from service.store.db import migrate
 log = logging.getLogger("casrl.service")
 
 
+def _finite_json(value: Any) -> Any:
+    """``value`` with every non-finite float as a string: a 422 must be valid JSON.
+
+    Starlette renders with ``allow_nan=False``, so an error echoing ``input: inf`` used to
+    turn the 422 into a 500 (and break the keep-alive connection it was sent on).
+    """
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, dict):
+        return {k: _finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_json(v) for v in value]
+    return value
+
+
 def _message(errors: list[dict]) -> str:
     """``seeds: Input should be greater than 0; ...``: every error names its field."""
     parts = []
@@ -39,6 +56,24 @@ def _message(errors: list[dict]) -> str:
     return "; ".join(parts)
 
 
+def _announce(ctx: ServiceContext) -> Any:
+    """Records this deployment's artifact root, prints its identity and announces it in Redis."""
+    from service.presence import Beacon
+    from service.queue import register_deployment
+    from service.store.identity import adopt_artifact_root, redact
+
+    settings = ctx.settings
+    ident = adopt_artifact_root(ctx.db, settings.resolved_artifact_url)
+    if ident.artifact_url != settings.resolved_artifact_url:
+        log.error("this API's artifact root %s is not the deployment's %s: checkpoint links will be wrong",
+                  settings.resolved_artifact_url, ident.artifact_url)
+    log.info("store %s  namespace %s  artifacts %s  redis %s", redact(settings.resolved_database_url),
+             ident.namespace, ident.artifact_url, redact(settings.redis_url))
+    beacon = Beacon(lambda: register_deployment(ctx.queue.redis, ident.namespace, {"artifact_url": ident.artifact_url}))
+    beacon.start()
+    return beacon
+
+
 def create_app(settings: Settings | None = None, *, reaper: bool | None = None) -> FastAPI:
     settings = settings or get_settings()
     ctx = ServiceContext(settings)
@@ -46,6 +81,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         migrate(ctx.db.engine)
+        beacon = _announce(ctx)
         if not settings.auth_enabled:
             log.warning("no API key configured (CASRL_API_KEYS): writes are open, serving on 127.0.0.1 only")
         thread = None
@@ -57,6 +93,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
         try:
             yield
         finally:
+            beacon.halt()
             if thread is not None:
                 thread.halt()
 
@@ -74,7 +111,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = jsonable_encoder(exc.errors())
+        errors = _finite_json(jsonable_encoder(exc.errors()))
         return JSONResponse(status_code=422, content={"detail": errors, "message": _message(errors)})
 
     @app.exception_handler(SpecRejected)

@@ -10,14 +10,28 @@ non-empty one, so priority is strict and needs no scheduler.
 
 Each execution gets its own RQ id (``<job>-a<attempt>``), so a re-enqueued job never
 collides with the stale entry a dead worker left in RQ's registries.
+
+Queue names and this module's own keys carry the store's namespace
+(``service.store.identity``): ``casrl-<id>:cpu``.  Two deployments can share a Redis.
+
+Connections retry with exponential backoff (redis-py's ``Retry``), so a Redis restart
+is a pause, not a crash.  Workers announce themselves with a key that expires
+(``<namespace>:worker:<name>``); ``/health`` counts those, so a SIGKILLed worker stops
+counting within ``PRESENCE_TTL_S``.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from redis import Redis
+from redis.backoff import ExponentialWithJitterBackoff
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+from redis.retry import Retry
 from rq import Queue, Worker
 from rq.job import Job as RQJob
 from rq.job import JobStatus
@@ -46,11 +60,33 @@ def rq_job_id(job_id: str, attempt: int) -> str:
     return f"{job_id}-a{attempt}"
 
 
-def connect(url: str, timeout: float | None = 5.0, socket_timeout: float | None = None) -> Redis:
-    """``socket_timeout`` stays None for workers: RQ blocks on BLPOP for minutes."""
+#: how long a worker's presence key lives without a refresh; refreshed every third of it
+PRESENCE_TTL_S = 15
+
+
+def backoff() -> ExponentialWithJitterBackoff:
+    """The one reconnect schedule: 0.25 s doubling to 10 s, with jitter."""
+    return ExponentialWithJitterBackoff(base=0.25, cap=10.0)
+
+
+def connect(url: str, timeout: float | None = 5.0, socket_timeout: float | None = None, retries: int = 3) -> Redis:
+    """``socket_timeout`` stays None for workers: RQ blocks on BLPOP for minutes.
+
+    ``retries``: each command is retried this many times on a connection error or a
+    timeout, with ``backoff()`` between tries (about 40 s in all for 8).
+    """
     return Redis.from_url(
-        url, socket_connect_timeout=timeout, socket_timeout=socket_timeout, health_check_interval=30
+        url,
+        socket_connect_timeout=timeout,
+        socket_timeout=socket_timeout,
+        health_check_interval=30,
+        retry=Retry(backoff(), retries),
+        retry_on_error=[RedisConnectionError, RedisTimeoutError],
     )
+
+
+def namespaced(namespace: str | None, name: str) -> str:
+    return f"{namespace}:{name}" if namespace else name
 
 
 @dataclass(frozen=True)
@@ -64,19 +100,29 @@ class Delivery:
 
 
 class JobQueue:
-    def __init__(self, redis: Redis, settings: Settings) -> None:
+    """The queues of one store (``namespace``) on one Redis."""
+
+    def __init__(self, redis: Redis, settings: Settings, namespace: str | None = None) -> None:
         self.redis = redis
         self.settings = settings
+        self.namespace = namespace
         self._queues: dict[str, Queue] = {}
 
     @classmethod
-    def from_settings(cls, settings: Settings) -> JobQueue:
-        return cls(connect(settings.redis_url, socket_timeout=10.0), settings)
+    def from_settings(cls, settings: Settings, namespace: str | None = None) -> JobQueue:
+        """``namespace`` defaults to the identity of the database ``settings`` name."""
+        if namespace is None:
+            from service.store.db import Database
+            from service.store.identity import load_identity
+
+            namespace = load_identity(Database.from_url(settings.resolved_database_url)).namespace
+        return cls(connect(settings.redis_url, socket_timeout=10.0), settings, namespace)
 
     def queue(self, name: str) -> Queue:
+        """The RQ queue for the physical queue ``name`` (``cpu-high``) of this store."""
         q = self._queues.get(name)
         if q is None:
-            q = Queue(name, connection=self.redis, serializer=JSONSerializer)
+            q = Queue(namespaced(self.namespace, name), connection=self.redis, serializer=JSONSerializer)
             self._queues[name] = q
         return q
 
@@ -129,7 +175,61 @@ class JobQueue:
         return out
 
     def worker_count(self) -> int:
-        return Worker.count(connection=self.redis)
+        """Live workers of this store, judged by their presence keys (not RQ's registry)."""
+        return len(self.live_workers())
+
+    def live_workers(self) -> list[dict[str, Any]]:
+        """What each live worker of this store announced (name, host, pid, queues, ...)."""
+        keys = list(self.redis.scan_iter(match=presence_key(self.namespace, "*"), count=500))
+        if not keys:
+            return []
+        out = []
+        for raw in self.redis.mget(keys):
+            if raw:
+                try:
+                    out.append(json.loads(raw))
+                except ValueError:
+                    continue
+        return out
+
+    def served_queues(self) -> set[str]:
+        """The logical queues some live worker of this store listens on."""
+        return {q for w in self.live_workers() for q in w.get("queues", [])}
 
     def ping(self) -> bool:
         return bool(self.redis.ping())
+
+
+def presence_key(namespace: str | None, worker_name: str) -> str:
+    return namespaced(namespace, f"worker:{worker_name}")
+
+
+def announce(redis: Redis, namespace: str | None, worker_name: str, info: dict[str, Any]) -> None:
+    """Sets (or refreshes) a worker's presence key; it expires after ``PRESENCE_TTL_S``."""
+    redis.set(presence_key(namespace, worker_name), json.dumps(info), ex=PRESENCE_TTL_S)
+
+
+def withdraw(redis: Redis, namespace: str | None, worker_name: str) -> None:
+    redis.delete(presence_key(namespace, worker_name))
+
+
+DEPLOYMENT_TTL_S = 120
+
+
+def register_deployment(redis: Redis, namespace: str, info: dict[str, Any]) -> None:
+    """Announces that a deployment (a store) uses this Redis; refreshed by its processes."""
+    redis.set(f"casrl:deployment:{namespace}", json.dumps(info), ex=DEPLOYMENT_TTL_S)
+
+
+def deployments(redis: Redis) -> dict[str, dict[str, Any]]:
+    """Every deployment announced on this Redis in the last ``DEPLOYMENT_TTL_S``."""
+    out: dict[str, dict[str, Any]] = {}
+    for key in redis.scan_iter(match="casrl:deployment:*", count=500):
+        raw = redis.get(key)
+        if raw:
+            name = key.decode().split(":", 2)[2] if isinstance(key, bytes) else str(key).split(":", 2)[2]
+            try:
+                out[name] = json.loads(raw)
+            except ValueError:
+                out[name] = {}
+    return out

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
 MAX_JOBS = 10_000
 MAX_GRID_CELLS = 400
@@ -51,12 +51,37 @@ def _enum(names: Any) -> Any:
 EnvName = Annotated[str, Field(json_schema_extra=_enum(known_envs), max_length=64)]
 
 
+def non_finite_path(value: Any, path: str = "") -> str | None:
+    """The path of the first NaN or infinity inside ``value``, or None.
+
+    JSON has no such numbers, but Python's parser accepts ``NaN`` and ``Infinity``; they
+    must be refused here (a 422), never reach the database (PostgreSQL's JSONB rejects
+    them) or a job.
+    """
+    if isinstance(value, float) and not math.isfinite(value):
+        return path or "value"
+    if isinstance(value, dict):
+        for k, v in value.items():
+            found = non_finite_path(v, f"{path}.{k}" if path else str(k))
+            if found:
+                return found
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            found = non_finite_path(v, f"{path}.{i}" if path else str(i))
+            if found:
+                return found
+    return None
+
+
 def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
     if len(value) > 200:
         raise ValueError("at most 200 override keys")
     for key in value:
         if not _DOTTED.match(key):
             raise ValueError(f"override key {key!r} is not a dotted name like 'cem.population'")
+    bad = non_finite_path(value)
+    if bad:
+        raise ValueError(f"{bad}: NaN and infinity are not accepted")
     if len(json.dumps(value, default=str)) > 20_000:
         raise ValueError("overrides too large (over 20,000 characters as JSON)")
     return value
@@ -136,8 +161,10 @@ class ExperimentSpec(BaseModel):
     name: str = Field("experiment", min_length=1, max_length=200)
     env: EnvName | list[EnvName] = Field(..., description="environment name(s), see casrl.available_envs()")
     methods: list[MethodSpec] = Field(..., min_length=1, max_length=32, description="names or {name, overrides}")
-    seeds: int | list[int] = Field(1, description="a count (seeds 0..n-1) or an explicit list")
-    episodes: int | None = Field(None, ge=1, le=100_000, description="adaptive episodes; None keeps the preset's")
+    seeds: StrictInt | list[StrictInt] = Field(1, description="a count (seeds 0..n-1) or an explicit list")
+    episodes: StrictInt | None = Field(
+        None, ge=1, le=100_000, description="adaptive episodes (an integer, not a boolean); None keeps the preset's"
+    )
     preset: Literal["smoke", "paper"] = "smoke"
     overrides: dict[str, Any] = Field(default_factory=dict, description="dotted config keys for every job")
     grid: GridSpec | None = None
@@ -284,9 +311,66 @@ class ExperimentSpec(BaseModel):
                 ]
                 for field, overrides in layers:
                     try:
-                        _build_config(env, method.name, self.preset, overrides, self.episodes)
+                        cfg = _build_config(env, method.name, self.preset, overrides, self.episodes)
                     except ValueError as exc:  # pydantic.ValidationError is a ValueError
                         raise SpecError(field, _short(exc)) from exc
+                self._check_size(env, i, method, cfg)
+
+    def _check_size(self, env: str, i: int, method: MethodSpec, cfg: Any) -> None:
+        """Refuses a job whose estimated memory exceeds one job's budget (``service.bounds``)."""
+        from service import bounds
+
+        try:
+            from casrl.registry import make_task
+
+            task = make_task(env)
+            obs_dim, act_dim = int(task.obs_dim), int(task.act_dim)
+        except Exception:  # noqa: BLE001 - an env whose task cannot be built here: assume a small one
+            obs_dim, act_dim = 32, 8
+        reference = _build_config(env, method.name, self.preset, {}, None)
+        episodes = (
+            _get_int(cfg, "pretrain.random_episodes") + _get_int(cfg, "pretrain.mpc_episodes")
+            + _get_int(cfg, "adapt_episodes") + MAX_GRID_CELLS
+        )
+        message = bounds.check(cfg, reference, obs_dim, act_dim, episodes)
+        if message is None:
+            return
+        key = message.split("=", 1)[0]
+        if key in method.overrides:
+            field = f"methods.{i}.overrides"
+        elif key in self.overrides:
+            field = "overrides"
+        elif key == "adapt_episodes" and self.episodes is not None:
+            field = "episodes"
+        else:
+            field = "preset"
+        raise SpecError(field, message)
+
+
+def _get_int(cfg: Any, path: str) -> int:
+    node = cfg
+    for part in path.split("."):
+        node = getattr(node, part, 0)
+    try:
+        return int(node)
+    except (TypeError, ValueError):
+        return 0
+
+
+def placement_warning(spec: ExperimentSpec, served: set[str]) -> str | None:
+    """A warning when no live worker serves the spec's queue (the jobs would wait forever).
+
+    Accepted anyway: a worker for that queue may be started later.
+    """
+    queue = spec.queue()
+    if queue in served:
+        return None
+    device = spec.resources.device
+    what = "cuda" if device.startswith("cuda") else queue
+    return (
+        f"resources: no live worker serves queue {queue!r} (device {device}); the jobs wait for a {what} worker "
+        f"(start one with: CASRL_QUEUES={queue} casrl worker)"
+    )
 
 
 @dataclass(frozen=True)

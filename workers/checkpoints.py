@@ -7,9 +7,14 @@ store's temporary-name-then-move, so ``latest()`` never sees a torn blob.
 
 from __future__ import annotations
 
+import logging
 import re
+from collections.abc import Callable, Iterator, Sequence
 
 from service.store.artifacts import ArtifactStore, safe_component
+from service.store.fencing import Superseded
+
+log = logging.getLogger(__name__)
 
 _NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
 
@@ -35,13 +40,60 @@ class FsspecCheckpointStore:
             self.artifacts.delete((*self._dir, f"ckpt-{old:06d}.pt"))
 
     def latest(self) -> tuple[int, bytes] | None:
+        return next(self.newest_first(), None)
+
+    def newest_first(self) -> Iterator[tuple[int, bytes]]:
         for episode in reversed(self._existing()):
             try:
-                return episode, self.artifacts.get_bytes((*self._dir, f"ckpt-{episode:06d}.pt"))
+                yield episode, self.artifacts.get_bytes((*self._dir, f"ckpt-{episode:06d}.pt"))
             except FileNotFoundError:  # pruned by a concurrent save: take the next newest
                 continue
-        return None
 
     @property
     def uri(self) -> str:
         return self.artifacts.uri(*self._dir)
+
+
+class CoveredCheckpoints:
+    """The library's CheckpointStore for one execution: covered resumes, fenced saves.
+
+    ``planned``: the run's schedule as episode keys, in order (checkpoint ``k`` means
+    ``planned[:k]`` are done); ``stored()``: the keys the database holds;
+    ``current()``: whether this execution is still the job's current one.
+    """
+
+    def __init__(
+        self,
+        inner: FsspecCheckpointStore,
+        planned: Sequence[tuple[str, int, str]],
+        stored: Callable[[], set[tuple[str, int, str]]],
+        current: Callable[[], bool],
+    ) -> None:
+        self.inner = inner
+        self.planned = list(planned)
+        self.stored = stored
+        self.current = current
+        self.resumed_from: int | None = None
+
+    def save(self, episode: int, blob: bytes) -> None:
+        if not self.current():
+            raise Superseded(f"checkpoint {episode} of a superseded execution")
+        self.inner.save(episode, blob)
+
+    def latest(self) -> tuple[int, bytes] | None:
+        have = self.stored()
+        for episode, blob in self.inner.newest_first():
+            missing = [k for k in self.planned[:episode] if k not in have]
+            if not missing:
+                self.resumed_from = episode
+                return episode, blob
+            log.warning(
+                "checkpoint %s of %s is not covered by the store (%d episodes missing, first %s): not resuming from it",
+                episode, self.inner.job_id, len(missing), missing[0],
+            )
+        self.resumed_from = 0
+        return None
+
+    @property
+    def uri(self) -> str:
+        return self.inner.uri

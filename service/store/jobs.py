@@ -8,9 +8,15 @@
 
 ``attempt`` is a fencing token: every re-enqueue increments it, and every write a worker
 makes is conditioned on the row still carrying the worker's attempt.  A worker that was
-declared lost but is in fact alive (a long GC pause, a network split) finds its
-heartbeat refused and stops; it can never overwrite the state of the execution that
-replaced it.  Several reapers may run at once: only the one whose UPDATE matches wins.
+declared lost but is in fact alive (a long GC pause, a network split, a horse orphaned
+by its worker) finds its heartbeat refused and stops; its metric writes and its finish
+are refused too (``fence``), so it can never add to or overwrite the state of the
+execution that replaced it.  Several reapers may run at once: only the one whose UPDATE
+matches wins.
+
+``finished`` is checked, not assumed: a job finishes only when every episode its
+schedule plans is stored (``Incomplete`` otherwise), and its summary and
+``episodes_done`` are computed from the stored rows.
 """
 
 from __future__ import annotations
@@ -28,7 +34,9 @@ from service.queue import Delivery, physical_queue
 from service.settings import Settings
 from service.spec import ExperimentSpec
 from service.store.events import append_event, append_events
+from service.store.fencing import Superseded, fence
 from service.store.models import ACTIVE_STATUSES, Experiment, Job
+from service.store.records import EpisodeKey, stored_episode_keys, stored_summary
 from service.store.types import utcnow
 
 
@@ -38,6 +46,15 @@ class IdempotencyConflict(Exception):
 
 class InvalidTransition(Exception):
     pass
+
+
+class Incomplete(Exception):
+    """The run returned, but the store lacks some of its planned episodes."""
+
+    def __init__(self, missing: list[EpisodeKey], planned: int) -> None:
+        super().__init__(f"{len(missing)} of {planned} planned episodes are not stored (first: {missing[:3]})")
+        self.missing = missing
+        self.planned = planned
 
 
 def new_experiment_id() -> str:
@@ -139,14 +156,27 @@ def _update_returning(session: Session, stmt: Any) -> Job | None:
     return session.get(Job, row[0])
 
 
-def claim(session: Session, job_id: str, attempt: int, worker: str) -> Job | None:
+def claim(
+    session: Session,
+    job_id: str,
+    attempt: int,
+    worker: str,
+    worker_pid: int | None = None,
+    artifact_url: str | None = None,
+    episodes_total: int | None = None,
+) -> Job | None:
     """queued -> running for this execution, or None if the execution is stale or cancelled."""
     now = utcnow()
+    values: dict[str, Any] = {"worker_pid": worker_pid}
+    if artifact_url is not None:
+        values["artifact_url"] = artifact_url
+    if episodes_total is not None:
+        values["episodes_total"] = episodes_total
     job = _update_returning(
         session,
         update(Job)
         .where(Job.id == job_id, Job.attempt == attempt, Job.status == "queued", Job.cancel_requested.is_(False))
-        .values(status="running", worker=worker, heartbeat_at=now, started_at=now, updated_at=now),
+        .values(status="running", worker=worker, heartbeat_at=now, started_at=now, updated_at=now, **values),
     )
     if job is not None:
         _status_event(session, job, "running", worker=worker)
@@ -182,7 +212,8 @@ def peek(session: Session, job_id: str, attempt: int) -> Beat:
     return Beat(alive=True, cancel=bool(row[2]))
 
 
-_PROGRESS_KEYS = {"episodes_done", "episodes_total", "current_phase", "current_episode"}
+#: ``episodes_done`` is not among them: it is counted from the stored rows (records.py)
+_PROGRESS_KEYS = {"episodes_total", "current_phase", "current_episode"}
 
 
 def _end(session: Session, job_id: str, attempt: int, status: str, **values: Any) -> Job | None:
@@ -199,10 +230,28 @@ def _end(session: Session, job_id: str, attempt: int, status: str, **values: Any
     return job
 
 
-def finish(session: Session, job_id: str, attempt: int, summary: dict[str, Any]) -> Job | None:
-    job = session.get(Job, job_id)
-    done = {"episodes_done": job.episodes_total} if job is not None and job.episodes_total else {}
-    return _end(session, job_id, attempt, "finished", summary=summary, error=None, traceback=None, **done)
+def finish(
+    session: Session, job_id: str, attempt: int, summary: dict[str, Any], planned: list[EpisodeKey] | None = None
+) -> Job | None:
+    """running -> finished, only for the current attempt and only if the store is complete.
+
+    ``planned``: every (phase, episode, cell) the run's schedule holds; if any is not
+    stored, raises ``Incomplete`` and changes nothing.  The stored summary is computed
+    from the metric rows (``summary`` contributes only keys that are not per-phase, such
+    as ``resumed_from``), so it covers every stored episode, resumed or not.
+    """
+    fence(session, job_id, attempt)
+    stored = stored_episode_keys(session, job_id)
+    if planned is not None:
+        missing = [k for k in planned if k not in stored]
+        if missing:
+            raise Incomplete(missing, len(planned))
+    final = {k: v for k, v in summary.items() if not isinstance(v, dict)}
+    final.update(stored_summary(session, job_id))
+    if planned is not None:
+        final["episodes"] = len(planned)
+    return _end(session, job_id, attempt, "finished", summary=final, error=None, traceback=None,
+                episodes_done=len(stored))
 
 
 def fail(session: Session, job_id: str, attempt: int, error: str, tb: str | None) -> Job | None:
@@ -250,6 +299,7 @@ def requeue(
             attempt=attempt + 1,
             lost_count=lost_count,
             worker=None,
+            worker_pid=None,
             heartbeat_at=None,
             enqueued_at=now,
             updated_at=now,
@@ -262,6 +312,12 @@ def requeue(
     assert job is not None
     _status_event(session, job, "queued", reason=reason, lost=lost)
     return _delivery(job)
+
+
+def running_on(session: Session, worker: str) -> list[tuple[str, int]]:
+    """The running executions a worker (by name) holds, e.g. one that just died."""
+    rows = session.execute(select(Job.id, Job.attempt).where(Job.status == "running", Job.worker == worker)).all()
+    return [(r[0], r[1]) for r in rows]
 
 
 def stale_running(session: Session, timeout_s: float, limit: int = 500) -> list[tuple[str, int]]:
@@ -368,6 +424,7 @@ def retry_job(session: Session, job_id: str) -> Delivery:
             error=None,
             traceback=None,
             worker=None,
+            worker_pid=None,
             heartbeat_at=None,
             finished_at=None,
             enqueued_at=now,

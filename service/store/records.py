@@ -4,6 +4,10 @@
 resumed after a crash re-runs the episode that was in flight) write nothing twice, on
 SQLite and PostgreSQL alike.  The metric rows, the episode row, the job's progress and
 the event announcing them commit together, so a reader never sees one without the other.
+
+With ``attempt`` the batch is fenced (``service.store.fencing``): a stale execution's
+rows are refused.  ``jobs.episodes_done`` is recounted from the stored episode rows in
+the same transaction, so it never lags what is stored.
 """
 
 from __future__ import annotations
@@ -12,11 +16,15 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import Table
+from sqlalchemy import Table, func, select, update
 from sqlalchemy.orm import Session
 
 from service.store.events import append_event
-from service.store.models import PHASES, Episode, Metric
+from service.store.fencing import fence
+from service.store.models import PHASES, Episode, Job, Metric
+
+#: (phase, episode, cell) with cell '' when the record has none: one stored episode
+EpisodeKey = tuple[str, int, str]
 
 _CHUNK = 1000  # rows per statement: well under SQLite's bound-parameter limit
 
@@ -64,10 +72,17 @@ def validate_record(record: dict[str, Any]) -> None:
     int(record["episode"])
 
 
-def write_records(session: Session, experiment_id: str, job_id: str, records: Sequence[dict[str, Any]]) -> int:
-    """Inserts what is new in ``records``; returns the number of new metric rows."""
+def write_records(
+    session: Session, experiment_id: str, job_id: str, records: Sequence[dict[str, Any]], attempt: int | None = None
+) -> int:
+    """Inserts what is new in ``records``; returns the number of new metric rows.
+
+    ``attempt``: refuse the batch (``Superseded``) unless it is the job's current execution.
+    """
     for rec in records:
         validate_record(rec)
+    if attempt is not None:
+        fence(session, job_id, attempt)
     episode_rows = [
         {
             "job_id": job_id,
@@ -94,6 +109,9 @@ def write_records(session: Session, experiment_id: str, job_id: str, records: Se
     new_metrics = _insert_ignore(
         session, Metric.__table__, metric_rows, ["job_id", "phase", "episode", "cell", "name"]
     )
+    if new_episodes:
+        done = session.scalar(select(func.count()).select_from(Episode).where(Episode.job_id == job_id))
+        session.execute(update(Job).where(Job.id == job_id).values(episodes_done=int(done or 0)))
     if new_episodes or new_metrics:
         append_event(
             session,
@@ -114,3 +132,39 @@ def write_records(session: Session, experiment_id: str, job_id: str, records: Se
             job_id=job_id,
         )
     return new_metrics
+
+
+def stored_episode_keys(session: Session, job_id: str) -> set[EpisodeKey]:
+    """Every (phase, episode, cell) of the job that the store holds."""
+    rows = session.execute(select(Episode.phase, Episode.episode, Episode.cell).where(Episode.job_id == job_id)).all()
+    return {(r[0], int(r[1]), r[2] or "") for r in rows}
+
+
+def stored_summary(session: Session, job_id: str) -> dict[str, Any]:
+    """Per phase: episodes stored, mean return and mean violation rate, from the rows.
+
+    The same shape as the library's run summary, but over every stored episode, so a
+    resumed job's summary covers the episodes before the resume too.
+    """
+    counts = dict(
+        session.execute(
+            select(Episode.phase, func.count()).where(Episode.job_id == job_id).group_by(Episode.phase)
+        ).all()
+    )
+    means = {
+        (r[0], r[1]): r[2]
+        for r in session.execute(
+            select(Metric.phase, Metric.name, func.avg(Metric.value))
+            .where(Metric.job_id == job_id, Metric.name.in_(("return", "violation_rate")))
+            .group_by(Metric.phase, Metric.name)
+        ).all()
+    }
+    out: dict[str, Any] = {}
+    for phase in PHASES:
+        ret, viol = means.get((phase, "return")), means.get((phase, "violation_rate"))
+        out[phase] = {
+            "episodes": int(counts.get(phase, 0)),
+            "return": None if ret is None else float(ret),
+            "violation_rate": None if viol is None else float(viol),
+        }
+    return out
