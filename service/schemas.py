@@ -101,6 +101,11 @@ class ExperimentOut(BaseModel):
     jobs: list[JobBrief] | None = Field(None, description="present in the response to POST /experiments")
     created: bool | None = Field(None, description="False when an Idempotency-Key matched an earlier submission")
     warnings: list[str] = Field(default_factory=list)
+    reuse: dict[str, int] | None = Field(
+        None,
+        description="on POST: jobs kept (finished), resumed (failed/cancelled, from their checkpoints), added, "
+        "in_flight (queued/running) and adopted (results copied from a finished job with the same run key)",
+    )
 
     @classmethod
     def of(cls, exp: Experiment, progress: Progress, **extra: Any) -> ExperimentOut:

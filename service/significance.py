@@ -137,8 +137,10 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
     vb = sum((x - mb) ** 2 for x in xb) / (nb - 1)
     qa, qb = va / na, vb / nb
     se2 = qa + qb
-    if se2 <= 0.0:
-        return Welch(na, nb, ma, mb, diff, diff, diff, None, None, None, "no spread across seeds on either side: no test")
+    if se2 <= 0.0:  # every seed the same on both sides: the difference is what it is
+        if diff == 0.0:
+            return Welch(na, nb, ma, mb, diff, diff, diff, None, None, None, "the same constant on both sides: no test")
+        return Welch(na, nb, ma, mb, diff, diff, diff, None, None, 0.0, "no spread across seeds on either side: p = 0")
     se = math.sqrt(se2)
     df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1))
     t = diff / se

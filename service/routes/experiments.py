@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Resp
 from redis.exceptions import RedisError
 from sqlalchemy.exc import IntegrityError
 
+from service import resubmit
 from service.auth import require_write
 from service.context import ServiceContext
 from service.routes.deps import EXPERIMENT_ID, ctx
@@ -46,7 +47,10 @@ class SpecRejected(Exception):
     response_model=ExperimentOut,
     dependencies=[Depends(require_write)],
     responses={
-        200: {"model": ExperimentOut, "description": "an earlier submission with the same Idempotency-Key"},
+        200: {
+            "model": ExperimentOut,
+            "description": "an earlier submission with the same Idempotency-Key, or the same spec again (only what is missing runs)",
+        },
         401: {"model": ErrorOut},
         409: {"model": ErrorOut, "description": "Idempotency-Key reused with a different spec"},
     },
@@ -60,34 +64,39 @@ def submit(
         Header(min_length=1, max_length=200, description="resubmitting with the same key returns the same experiment"),
     ] = None,
 ) -> ExperimentOut:
-    """Expand a spec into (env x method x seed) jobs, store them and enqueue them."""
+    """Expand a spec into (env x method x seed) jobs, store them and enqueue what must run.
+
+    A spec submitted again runs only what is missing (``service.resubmit``): finished
+    jobs with the same run key are kept or copied, failed and cancelled ones resume from
+    their checkpoints; ``reuse`` in the answer counts each.
+    """
     try:
         spec.check_configs()
     except SpecError as exc:
         raise SpecRejected(exc) from exc
     try:
         with c.db.write() as session:
-            created = transitions.create_experiment(session, spec, c.settings, idempotency_key)
+            created = resubmit.submit(session, spec, c.settings, idempotency_key)
     except transitions.IdempotencyConflict as exc:
         raise HTTPException(409, "this Idempotency-Key was used with a different spec") from exc
-    except IntegrityError:  # a concurrent request with the same key won the insert
+    except IntegrityError:  # a concurrent request with the same key (or the same spec) won the insert
         with c.db.write() as session:
-            created = transitions.create_experiment(session, spec, c.settings, idempotency_key)
+            created = resubmit.submit(session, spec, c.settings, idempotency_key)
     warnings: list[str] = []
-    if created.created:
+    if created.deliveries:
         try:
             c.queue.enqueue(created.deliveries)
         except RedisError as exc:
             log.warning("enqueue failed: %s; the reaper delivers the stored jobs when Redis answers", exc)
             warnings.append("queue unavailable: jobs are stored and will be delivered when Redis answers")
-    else:
+    if not created.created:
         response.status_code = status.HTTP_200_OK
     with c.db.read() as session:
         exp = created.experiment
         jobs, _ = queries.list_jobs(session, exp.id, limit=exp.job_count)
         progress = queries.experiment_progress(session, exp.id)
     return ExperimentOut.of(
-        exp, progress, jobs=[brief(j) for j in jobs], created=created.created, warnings=warnings
+        exp, progress, jobs=[brief(j) for j in jobs], created=created.created, warnings=warnings, reuse=created.reuse or None
     )
 
 

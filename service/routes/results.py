@@ -13,7 +13,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
-from service import analysis, exports, figures
+from service import analysis, claims, exports, figures
 from service.context import ServiceContext
 from service.metric_cache import MetricCache
 from service.routes.deps import EXPERIMENT_ID, ctx
@@ -196,6 +196,31 @@ def get_summary(
     """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
     and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n."""
     return _run(c, analysis.summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
+
+
+@router.get("/{experiment_id}/claims", responses=ERRORS)
+def get_claims(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = analysis.DEFAULT_WINDOW,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """The paper's claims C1-C5 as checks on this experiment: per check the Welch test and a verdict, per claim a verdict."""
+    return _run(c, claims.evaluate, cache, experiment_id, window=window, include=include)
+
+
+@router.get("/{experiment_id}/claims.md", responses=ERRORS, response_class=Response)
+def get_claims_markdown(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    window: Annotated[float, Query(gt=0, le=1)] = analysis.DEFAULT_WINDOW,
+    include: IncludeQ = "all",
+) -> Response:
+    """The claims table as markdown (what ``casrl report`` writes to ``claims.md``)."""
+    result = _run(c, claims.evaluate, cache, experiment_id, window=window, include=include)
+    return Response(claims.to_markdown(result), media_type="text/markdown; charset=utf-8")
 
 
 # ----------------------------------------------------------------------------- exports
