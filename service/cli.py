@@ -60,12 +60,17 @@ def worker(
     max_jobs: Annotated[int | None, typer.Option(help="exit after this many jobs")] = None,
 ) -> None:
     """Run an RQ worker for casrl jobs."""
+    from service.store.identity import ForeignStore
     from workers.worker import start_worker
 
     _logging()
     settings = _settings(worker_threads=threads)
     qs = [q.strip() for q in queues.split(",") if q.strip()] if queues else None
-    start_worker(settings, qs, burst=burst, name=name, reaper=reaper, max_jobs=max_jobs)
+    try:
+        start_worker(settings, qs, burst=burst, name=name, reaper=reaper, max_jobs=max_jobs)
+    except ForeignStore as exc:  # never serve a deployment this worker cannot write for
+        console.print(f"[red]casrl worker refuses to start:[/red] {exc}")
+        raise typer.Exit(2) from exc
 
 
 def _client(api_url: str | None, api_key: str | None) -> Any:
