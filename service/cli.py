@@ -1,6 +1,6 @@
 """The ``casrl`` command: the library's ``train`` plus the service's commands.
 
-``serve``, ``worker``, ``submit``, ``status``, ``up`` and ``report`` are the service's.  ``train``
+``serve``, ``worker``, ``submit``, ``status``, ``up``, ``report``, ``export`` and ``import`` are the service's.  ``train``
 comes from ``casrl.cli`` and is mounted only when it can be asked for (``train`` itself,
 or help): the worker parent must start without importing more than it needs, and never
 initialises CUDA.
@@ -25,7 +25,7 @@ from service.settings import Settings
 
 app = typer.Typer(help="casrl: Context-Aware Safe RL, as a library and an experiment service", add_completion=False, no_args_is_help=True)
 console = Console(stderr=True)
-SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "up", "report"}
+SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "up", "report", "export", "import"}
 
 
 def _settings(**overrides: Any) -> Settings:
@@ -256,18 +256,54 @@ def status(
         out.print(summary_table(jobs))
 
 
+def _experiment_ref(ref: str) -> str:
+    """An experiment id, or an export folder (its manifest names the experiment)."""
+    path = Path(ref)
+    if path.is_dir():
+        from service.transfer import ExportError, read_manifest
+
+        try:
+            return str(read_manifest(path)["experiment"]["id"])
+        except ExportError as exc:
+            console.print(f"[red]{exc}[/red]")
+            raise typer.Exit(2) from exc
+    return ref
+
+
+def _store_client(database_url: str | None) -> Any:
+    """An API client over an in-process app on the store itself: a report needs no server.
+
+    The app's start-up (which also announces the deployment in Redis) is not run: the
+    results routes need only the database, migrated here.
+    """
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.client import ApiClient
+    from service.store.db import Database, migrate
+
+    settings = _settings(database_url=database_url, api_reaper=False)
+    migrate(Database.from_url(settings.resolved_database_url).engine)
+    client = ApiClient.__new__(ApiClient)
+    client.http = TestClient(create_app(settings, reaper=False), base_url="http://store")
+    return client
+
+
 @app.command()
 def report(
-    experiment_id: Annotated[str, typer.Argument(help="an experiment id")],
+    experiment: Annotated[str, typer.Argument(help="an experiment id, or an export folder (casrl export)")],
     out: Annotated[Path, typer.Option("--out", help="folder for the figures (created if missing)")] = Path("report"),
     api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
     api_key: Annotated[str | None, typer.Option(help="API key (CASRL_API_KEY)")] = None,
     formats: Annotated[str, typer.Option(help="comma-separated figure formats")] = "png,svg",
+    store: Annotated[bool, typer.Option("--store", help="read the store (DATABASE_URL) in this process instead of asking the API")] = False,
+    database_url: Annotated[str | None, typer.Option(help="with --store: this database instead of DATABASE_URL")] = None,
 ) -> None:
-    """Save all of an experiment's figures (curves, heatmaps, model error) and its summary in a folder."""
+    """Save an experiment's figures (curves, heatmaps, model error), its summary and its claims table in a folder."""
     from service.client import ApiError
 
-    client = _client(api_url, api_key)
+    experiment_id = _experiment_ref(experiment)
+    client = _store_client(database_url) if store else _client(api_url, api_key)
     try:
         written = save_report(client, experiment_id, out, [f.strip() for f in formats.split(",") if f.strip()])
     except ApiError as exc:
@@ -289,16 +325,23 @@ REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
 
 
 def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) -> list[Path]:
-    """Fetches each figure in each format, and the summary and curves as JSON; returns the files written."""
+    """Fetches each figure in each format, the summary, curves and claims as JSON and the claims
+    table as markdown; returns the files written."""
     from service.client import ApiError
 
     out.mkdir(parents=True, exist_ok=True)
     client.experiment(experiment_id)  # a clear 404 before anything is written
     written: list[Path] = []
-    for name, endpoint in (("summary", "summary"), ("curves", "curves"), ("model-error", "model-error")):
+    for name, endpoint in (("summary", "summary"), ("curves", "curves"), ("model-error", "model-error"), ("claims", "claims")):
         path = out / f"{name}.json"
         path.write_text(json.dumps(client._json(client.http.get(f"/experiments/{experiment_id}/{endpoint}")), indent=2))
         written.append(path)
+    response = client.http.get(f"/experiments/{experiment_id}/claims.md")
+    if response.status_code >= 400:
+        client._json(response)  # raises ApiError with the server's message
+    path = out / "claims.md"
+    path.write_text(response.text)
+    written.append(path)
     for stem, endpoint, query in REPORT_FIGURES:
         for fmt in formats:
             response = client.http.get(f"/experiments/{experiment_id}/{endpoint}.{fmt}", params=query, timeout=120)
@@ -311,6 +354,66 @@ def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) 
             path.write_bytes(response.content)
             written.append(path)
     return written
+
+
+def _store(database_url: str | None, artifact_url: str | None) -> tuple[Any, Any]:
+    """The database (migrated) and the artifact store the settings name, or the ones given."""
+    from service.store.artifacts import open_store
+    from service.store.db import Database, migrate
+
+    settings = _settings(database_url=database_url, artifact_url=artifact_url)
+    db = Database.from_url(settings.resolved_database_url)
+    migrate(db.engine)
+    return db, open_store(settings.resolved_artifact_url, settings.artifact_options)
+
+
+@app.command("export")
+def export_cmd(
+    experiment_id: Annotated[str, typer.Argument(help="an experiment id")],
+    out: Annotated[Path, typer.Option("--out", help="the export folder (created; its files are replaced)")],
+    checkpoints: Annotated[bool, typer.Option("--checkpoints", help="also the newest checkpoint of every unfinished job")] = False,
+    database_url: Annotated[str | None, typer.Option(help="this database instead of DATABASE_URL")] = None,
+    artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
+) -> None:
+    """Write everything an experiment's figures and claims are computed from into a folder (reads the store)."""
+    from service.transfer import export_experiment
+
+    db, artifacts = _store(database_url, artifact_url)
+    try:
+        manifest = export_experiment(db, experiment_id, out, artifacts, checkpoints=checkpoints)
+    except KeyError as exc:
+        console.print(f"[red]no experiment {experiment_id} in {db.engine.url.render_as_string(hide_password=True)}[/red]")
+        raise typer.Exit(1) from exc
+    c = manifest["counts"]
+    console.print(f"exported {experiment_id}: {c['jobs']} jobs {c['by_status']}, {c['metric_rows']} metric rows, "
+                  f"{c['episode_rows']} episodes, {c['checkpoints']} checkpoints")
+    print(out)
+
+
+@app.command("import")
+def import_cmd(
+    folder: Annotated[Path, typer.Argument(help="an export folder (casrl export)", exists=True, file_okay=False)],
+    database_url: Annotated[str | None, typer.Option(help="this database instead of DATABASE_URL")] = None,
+    artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
+) -> None:
+    """Load an export into the store (SQLite or PostgreSQL); importing again changes nothing."""
+    from service.transfer import ExportError, import_export
+
+    db, artifacts = _store(database_url, artifact_url)
+    try:
+        result = import_export(db, folder, artifacts)
+    except ExportError as exc:
+        console.print(f"[red]import refused:[/red] {exc}")
+        raise typer.Exit(1) from exc
+    console.print(
+        f"imported {result.experiment_id} ({'new' if result.created else 'already here'}): {result.jobs_added} jobs added, "
+        f"{result.jobs_updated} updated, {result.metric_rows_added} metric rows, {result.episode_rows_added} episodes, "
+        f"{result.checkpoints_added} checkpoints"
+    )
+    for note in result.notes:
+        console.print(f"[yellow]note:[/yellow] {note}")
+    console.print(f"next: casrl report {result.experiment_id} --store --out DIR")
+    print(result.experiment_id)
 
 
 @app.command()
