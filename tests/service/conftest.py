@@ -1,4 +1,7 @@
-"""Real parts for the service tests: Redis db 13 (flushed per test), SQLite and PostgreSQL.
+"""Real parts for the service tests: a Redis db of this run's own, SQLite and PostgreSQL.
+
+The Redis db is leased for the whole run (``svc_helpers.lease_redis_db``), so two test
+runs on one machine never flush each other's queues.
 
 PostgreSQL runs in a schema made for this test session and dropped at the end; each
 test truncates the tables, so tests never see each other's rows.
@@ -16,11 +19,11 @@ import redis
 from sqlalchemy import create_engine, text
 
 from service.settings import Settings
-from svc_helpers import make_settings
+from svc_helpers import lease_redis_db, make_settings, require_or_skip
 from service.store import db as dbmod
 from service.store.db import Database, make_engine, migrate
 
-REDIS_URL = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/13")
+REDIS_BASE = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 PG_BASE = os.environ.get("CASRL_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 TABLES = ("events", "metrics", "episodes", "jobs", "experiments")
 
@@ -33,15 +36,22 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-@pytest.fixture
-def redis_url() -> Iterator[str]:
-    client = redis.Redis.from_url(REDIS_URL)
+@pytest.fixture(scope="session")
+def redis_run_url() -> Iterator[str]:
+    """A Redis db leased for this test run only."""
     try:
-        client.ping()
+        url, release = lease_redis_db(REDIS_BASE)
     except redis.ConnectionError:
-        pytest.skip(f"no Redis at {REDIS_URL}")
+        require_or_skip(f"no Redis at {REDIS_BASE}")
+    yield url
+    release()
+
+
+@pytest.fixture
+def redis_url(redis_run_url: str) -> Iterator[str]:
+    client = redis.Redis.from_url(redis_run_url)
     client.flushdb()
-    yield REDIS_URL
+    yield redis_run_url
     client.flushdb()
 
 
@@ -53,7 +63,7 @@ def pg_url() -> Iterator[str]:
         with admin.begin() as conn:
             conn.execute(text(f"CREATE SCHEMA {schema}"))
     except Exception as exc:  # noqa: BLE001
-        pytest.skip(f"no PostgreSQL at {PG_BASE}: {exc}")
+        require_or_skip(f"no PostgreSQL at {PG_BASE}: {exc}")
     url = f"{PG_BASE}?options=-csearch_path%3D{schema}"
     migrate(make_engine(url))
     yield url

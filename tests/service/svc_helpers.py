@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -21,6 +23,38 @@ TINY = {
     "pretrain.mpc_episodes": 0,
     "eval.grid_size": 1,
 }
+
+
+def require_or_skip(reason: str) -> None:
+    """Skips, unless ``CASRL_REQUIRE_SERVICES=1`` (CI): then a missing service fails the test."""
+    if os.environ.get("CASRL_REQUIRE_SERVICES") == "1":
+        pytest.fail(f"{reason} (CASRL_REQUIRE_SERVICES=1: required services must be present)")
+    pytest.skip(reason)
+
+
+def lease_redis_db(base_url: str, ttl_s: int = 6 * 3600):  # type: ignore[no-untyped-def]
+    """Leases a Redis db (1-15) for one test run: ``(url, release)``.
+
+    The lease is a key in db 0 set with NX, so concurrent runs on one Redis pick
+    different dbs; it expires on its own if a run dies without releasing it.
+    """
+    import redis
+
+    client = redis.Redis.from_url(base_url)
+    client.ping()
+    stem = base_url.rsplit("/", 1)[0] if base_url.count("/") >= 3 else base_url
+    for n in range(1, 16):
+        key = f"casrl-test-lease:{n}"
+        if client.set(key, str(os.getpid()), nx=True, ex=ttl_s):
+            return f"{stem}/{n}", lambda key=key: client.delete(key)
+    raise RuntimeError("all Redis dbs 1-15 are leased by other test runs")
+
+
+def rq_queue(settings: Settings, name: str = "cpu"):  # type: ignore[no-untyped-def]
+    """The RQ queue ``name`` of the store ``settings`` name (queue names are namespaced)."""
+    from service.queue import JobQueue
+
+    return JobQueue.from_settings(settings).queue(name)
 
 
 def make_settings(tmp_path: Path, db_url: str, redis_url: str, **extra: object) -> Settings:
@@ -64,14 +98,36 @@ def settings_env(settings: Settings, **extra: str) -> dict[str, str]:
     return env
 
 
+def spawn_logged(args: list[str], env: dict[str, str], log_path: Path | None = None, **kw: object) -> subprocess.Popen:
+    """A child process whose output goes to a file (never an undrained pipe): ``proc.log_path``."""
+    import tempfile
+
+    if log_path is None:
+        fd, name = tempfile.mkstemp(prefix="casrl-child-", suffix=".log")
+        os.close(fd)
+        log_path = Path(name)
+    with open(log_path, "ab") as out:
+        proc = subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT, **kw)  # type: ignore[call-overload]
+    proc.log_path = log_path  # type: ignore[attr-defined]
+    return proc
+
+
+def read_log(proc: subprocess.Popen) -> str:
+    path = getattr(proc, "log_path", None)
+    if path is None:
+        return ""
+    try:
+        return Path(path).read_text(errors="replace")
+    except OSError:
+        return ""
+
+
 def start_worker(settings: Settings, *args: str, **env: str) -> subprocess.Popen:
     """A real ``casrl worker`` process (a forking RQ worker) in its own session."""
-    return subprocess.Popen(
+    return spawn_logged(
         [sys.executable, "-m", "service.cli", "worker", *args],
+        settings_env(settings, **env),
         cwd=ROOT,
-        env=settings_env(settings, **env),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
         start_new_session=True,
     )
 
@@ -95,8 +151,7 @@ def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> str:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-    out = proc.stdout.read().decode(errors="replace") if proc.stdout else ""
-    return out
+    return read_log(proc)
 
 
 def free_port() -> int:
@@ -104,3 +159,55 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def descendants(pid: int) -> list[int]:
+    """Every descendant of ``pid`` (via /proc), so we can check none is left running."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+                parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    found, frontier = [], [pid]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parents.items() if pp == p]
+        found += kids
+        frontier += kids
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def spawn_up(cwd: Path, *args: str, **extra_env: str) -> subprocess.Popen:
+    """``casrl up ARGS`` in ``cwd``, output in ``cwd/up.log``.
+
+    REDIS_URL names a port nothing answers on, so it starts its embedded Redis.
+    """
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
+    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
+                "PYTHONPATH": os.pathsep.join([str(ROOT), str(Path(__file__).resolve().parent)])})
+    env.update(extra_env)
+    return spawn_logged([sys.executable, "-m", "service.cli", "up", *args], env, cwd / "up.log", cwd=cwd)
+
+
+def reap(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    return read_log(proc)
+
+
+def assert_all_stopped(pids: list[int], out: str) -> None:
+    time.sleep(0.5)
+    assert not [p for p in pids if alive(p)], out[-3000:]
+    assert "stopped" in out

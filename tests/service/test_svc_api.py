@@ -15,7 +15,7 @@ from service.queue import connect
 from service.settings import Settings
 from service.store import jobs as t
 from service.store.records import write_records
-from svc_helpers import make_settings
+from svc_helpers import make_settings, rq_queue
 
 KEY = "s3cret-key"
 AUTH = {"Authorization": f"Bearer {KEY}"}
@@ -40,7 +40,7 @@ def test_submit_stores_and_enqueues(client: TestClient, api_settings: Settings) 
     assert body["job_count"] == 3 and body["created"] is True
     assert [(j["method"], j["seed"], j["status"]) for j in body["jobs"]] == [("casrl", s, "queued") for s in range(3)]
     assert body["jobs"][0]["key"] == f"{body['id']}/cartpole/casrl/0"
-    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    q = rq_queue(api_settings)
     assert sorted(q.job_ids) == sorted(f"{j['id']}-a1" for j in body["jobs"])
     rq_job = q.fetch_job(body["jobs"][0]["id"] + "-a1")
     assert rq_job.timeout == api_settings.job_timeout_s and rq_job.args == [body["jobs"][0]["id"], 1]
@@ -54,7 +54,7 @@ def test_idempotency_key_returns_the_same_experiment(client: TestClient, api_set
     assert second.json()["id"] == first.json()["id"] and second.json()["created"] is False
     assert [j["id"] for j in second.json()["jobs"]] == [j["id"] for j in first.json()["jobs"]]
     assert client.get("/experiments").json()["total"] == 1
-    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    q = rq_queue(api_settings)
     assert q.count == 3  # nothing enqueued twice
     conflict = client.post("/experiments", json={**SPEC, "seeds": 4}, headers=h)
     assert conflict.status_code == 409
@@ -134,7 +134,7 @@ def test_cancel_and_retry(client: TestClient, api_settings: Settings) -> None:
     assert client.get(f"/jobs/{j1}").json()["status"] == "cancelled"
     retried = client.post(f"/jobs/{j1}/retry", headers=AUTH)
     assert retried.status_code == 200 and retried.json()["status"] == "queued" and retried.json()["attempt"] == 2
-    q = Queue("cpu", connection=connect(api_settings.redis_url), serializer=JSONSerializer)
+    q = rq_queue(api_settings)
     assert f"{j1}-a2" in q.job_ids
 
 

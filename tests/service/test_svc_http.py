@@ -20,6 +20,11 @@ from service.app import create_app
 from service.server import effective_host
 from service.settings import Settings
 from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until, free_port
+from svc_helpers import alive as _alive
+from svc_helpers import assert_all_stopped as _assert_all_stopped
+from svc_helpers import descendants as _children
+from svc_helpers import reap as _reap
+from svc_helpers import spawn_up as _spawn_up
 
 KEY = "k-http"
 
@@ -91,33 +96,6 @@ def test_cli_submit_wait_and_status(server: tuple[str, Settings], tmp_path: Path
     assert refused.returncode == 2 and "seeds" in refused.stderr
 
 
-def _children(pid: int) -> list[int]:
-    """Every descendant of ``pid`` (via /proc), so we can check none is left running."""
-    parents: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-                parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
-            except (OSError, ValueError, IndexError):
-                continue
-    found, frontier = [], [pid]
-    while frontier:
-        p = frontier.pop()
-        kids = [c for c, pp in parents.items() if pp == p]
-        found += kids
-        frontier += kids
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_casrl_up_runs_everything_and_ctrl_c_stops_it(tmp_path: Path) -> None:
@@ -173,24 +151,3 @@ def _healthy(port: int) -> bool:
         return httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
-
-
-def _spawn_up(cwd: Path, *args: str) -> subprocess.Popen:
-    """``casrl up ARGS`` in ``cwd`` with an unreachable REDIS_URL, so it starts its embedded Redis."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
-    env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
-                "PYTHONPATH": str(ROOT)})
-    return subprocess.Popen([sys.executable, "-m", "service.cli", "up", *args], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _reap(up: subprocess.Popen) -> str:
-    if up.poll() is None:
-        up.kill()
-    return up.stdout.read() if up.stdout else ""
-
-
-def _assert_all_stopped(descendants: list[int], out: str) -> None:
-    time.sleep(0.5)
-    assert not [p for p in descendants if _alive(p)], out[-3000:]
-    assert "stopped" in out

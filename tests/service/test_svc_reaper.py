@@ -16,6 +16,7 @@ from service.store import queries
 from service.store.db import Database
 from service.store.models import Job
 from service.store.types import utcnow
+from svc_helpers import rq_queue
 from workers.reaper import ReaperThread, reap_once
 
 
@@ -46,7 +47,7 @@ def test_a_silent_running_job_is_requeued_once(database: Database, settings: Set
         ja, jb = queries.get_job(s, a), queries.get_job(s, b)
     assert (ja.status, ja.attempt, ja.lost_count, ja.worker) == ("queued", 2, 1, None)
     assert (jb.status, jb.attempt) == ("running", 1)
-    q = Queue("cpu", connection=connect(settings.redis_url), serializer=JSONSerializer)
+    q = rq_queue(settings)
     assert f"{a}-a2" in q.job_ids
 
 
@@ -56,7 +57,7 @@ def test_jobs_lost_by_redis_are_redelivered_from_the_database(database: Database
     age(database, a, settings.reaper_timeout_s + 1, "enqueued_at")
     sweep = reap_once(database, JobQueue.from_settings(settings), settings)
     assert sweep.redelivered == [a]  # b was enqueued too recently to judge
-    q = Queue("cpu", connection=connect(settings.redis_url), serializer=JSONSerializer)
+    q = rq_queue(settings)
     assert q.job_ids == [f"{a}-a2"]
     with database.read() as s:
         assert queries.get_job(s, a).attempt == 2 and queries.get_job(s, a).status == "queued"

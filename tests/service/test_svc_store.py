@@ -14,6 +14,7 @@ from service.store import jobs as t
 from service.store import queries
 from service.store.db import Database, migrate
 from service.store.events import events_after
+from service.store.fencing import Superseded
 from service.store.models import Job, Metric
 from service.store.records import write_records
 from service.store.types import utcnow
@@ -102,10 +103,14 @@ def test_job_lifecycle_and_fencing(database: Database, settings: Settings) -> No
         assert job is not None and job.status == "running"
     with database.write() as s:
         assert t.claim(s, jid, 1, "w2") is None  # nobody claims it twice
-        beat = t.heartbeat(s, jid, 1, {"episodes_done": 2, "episodes_total": 4, "current_phase": "adapt", "current_episode": 0})
+        beat = t.heartbeat(s, jid, 1, {"episodes_done": 9, "episodes_total": 4, "current_phase": "adapt", "current_episode": 0})
         assert beat.alive and not beat.cancel
+    recs = [{"phase": "adapt", "episode": i, "cell": None, "params": {}, "metrics": {"return": float(i)}} for i in range(2)]
+    with database.write() as s:
+        write_records(s, exp.id, jid, recs, attempt=1)
     with database.read() as s:
         job = queries.get_job(s, jid)
+        # episodes_done counts stored episodes, not what the heartbeat claims
         assert job.episodes_done == 2 and job.current_phase == "adapt" and job.heartbeat_at is not None
         assert queries.experiment_progress(s, exp.id).fraction == pytest.approx(0.5 / 3)
     # the job is declared lost and requeued: the old execution is fenced out
@@ -114,16 +119,28 @@ def test_job_lifecycle_and_fencing(database: Database, settings: Settings) -> No
         assert d is not None and d.attempt == 2
     with database.write() as s:
         assert not t.heartbeat(s, jid, 1).alive
-        assert t.finish(s, jid, 1, {"x": 1}) is None
+    for stale in (lambda s: t.finish(s, jid, 1, {"x": 1}), lambda s: write_records(s, exp.id, jid, recs, attempt=1)):
+        with pytest.raises(Superseded), database.write() as s:
+            stale(s)
+    planned = [("adapt", i, "") for i in range(4)]
+    with database.write() as s:
         assert t.claim(s, jid, 2, "w2") is not None
-        assert t.finish(s, jid, 2, {"x": 1}).status == "finished"
+    with pytest.raises(t.Incomplete), database.write() as s:  # finished only when every planned episode is stored
+        t.finish(s, jid, 2, {"x": 1}, planned)
+    more = [{"phase": "adapt", "episode": i, "cell": None, "params": {}, "metrics": {"return": float(i)}} for i in range(2, 4)]
+    with database.write() as s:
+        write_records(s, exp.id, jid, more, attempt=2)
+        assert t.finish(s, jid, 2, {"x": 1}, planned).status == "finished"
     with database.read() as s:
         job = queries.get_job(s, jid)
-        assert job.attempt == 2 and job.lost_count == 1 and job.episodes_done == 4 and job.summary == {"x": 1}
+        assert job.attempt == 2 and job.lost_count == 1 and job.episodes_done == 4
+        assert job.summary["x"] == 1 and job.summary["episodes"] == 4
+        assert job.summary["adapt"] == {"episodes": 4, "return": 1.5, "violation_rate": None}  # from the stored rows
         seqs = [e.seq for e in events_after(s, exp.id)]
         assert seqs == list(range(1, len(seqs) + 1))  # gap-free per experiment
         assert [e.payload["status"] for e in events_after(s, exp.id) if e.kind == "job.status"] == [
             "running", "queued", "running", "finished"]
+        assert [e.payload.get("new_rows") for e in events_after(s, exp.id) if e.kind == "metrics"] == [2, 2]
 
 
 def test_stale_heartbeats_are_reaped_until_max_attempts(database: Database, settings: Settings) -> None:

@@ -111,7 +111,7 @@ def test_sigkilled_worker_is_resumed_by_another(db: str, tmp_path: Path, redis_u
         wait_until(lambda: job(settings, job_id).episodes_done >= 3, timeout=90, what="a few episodes")
         j = job(settings, job_id)
         assert j.status == "running" and j.episodes_done < n
-        horse = int(j.worker.rsplit(":", 1)[1])
+        horse = int(j.worker_pid)
         # the machine is gone: the worker and its work-horse die together, no clean-up at all
         os.kill(first.pid, signal.SIGKILL)
         os.kill(horse, signal.SIGKILL)
