@@ -72,6 +72,12 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def guarded_fork() -> int:
+    """``os.fork()`` while no fork-safe database session is open in this process."""
+    with dbmod.FORK_LOCK:
+        return os.fork()
+
+
 class CasrlWorker(Worker):
     def request_stop(self, signum: int, frame: FrameType | None) -> None:
         horse = self.horse_pid
@@ -87,8 +93,7 @@ class CasrlWorker(Worker):
         """RQ's fork, with no database handle open at the moment of ``fork()`` and a horse
         that cannot outlive this worker."""
         parent = os.getpid()
-        with dbmod.FORK_LOCK:
-            child_pid = os.fork()
+        child_pid = guarded_fork()
         os.environ["RQ_WORKER_ID"] = self.name
         os.environ["RQ_JOB_ID"] = job.id
         if child_pid == 0:

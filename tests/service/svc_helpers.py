@@ -191,12 +191,14 @@ def alive(pid: int) -> bool:
 def spawn_up(cwd: Path, *args: str, **extra_env: str) -> subprocess.Popen:
     """``casrl up ARGS`` in ``cwd``, output in ``cwd/up.log``.
 
-    REDIS_URL names a port nothing answers on, so it starts its embedded Redis.
+    REDIS_URL names a port nothing answers on, so it starts its embedded Redis; an
+    empty value in ``extra_env`` removes that variable.
     """
     env = {k: v for k, v in os.environ.items() if not k.startswith("CASRL_") and k not in ("DATABASE_URL", "ARTIFACT_URL")}
     env.update({"REDIS_URL": "redis://127.0.0.1:1/0", "OMP_NUM_THREADS": "1", "CASRL_WORKER_THREADS": "1",
                 "PYTHONPATH": os.pathsep.join([str(ROOT), str(Path(__file__).resolve().parent)])})
     env.update(extra_env)
+    env = {k: v for k, v in env.items() if v != ""}
     return spawn_logged([sys.executable, "-m", "service.cli", "up", *args], env, cwd / "up.log", cwd=cwd)
 
 
