@@ -1,0 +1,151 @@
+"""Submitting the same spec again runs only what is missing (service.resubmit).
+
+Over HTTP with real Redis and both databases: finished jobs are kept, failed ones
+resumed, in-flight ones left alone, added seeds created, another experiment's finished
+results adopted, and a changed configuration is new work.  With a real worker process:
+a second submission enqueues nothing for finished work and resumes a cancelled job from
+its checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from service.app import create_app
+from service.queue import JobQueue
+from service.resubmit import run_key
+from service.settings import Settings
+from service.store import jobs as t
+from service.store.db import Database
+from service.store.models import Job, Metric
+from service.store.records import write_records
+from svc_helpers import TINY, make_settings, start_worker, stop_process, wait_until
+
+SPEC = {"name": "again", "env": "cartpole", "methods": ["casrl"], "seeds": 2, "episodes": 2, "overrides": TINY,
+        "resources": {"threads": 1}}
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def queued_ids(settings: Settings) -> list[str]:
+    return sorted(JobQueue.from_settings(settings).queue("cpu").job_ids)
+
+
+def metric_count(db: Database, job_id: str) -> int:
+    with db.read() as s:
+        return int(s.scalar(select(func.count()).select_from(Metric).where(Metric.job_id == job_id)) or 0)
+
+
+def test_run_key_is_the_library_checkpoint_fingerprint() -> None:
+    """Same key <=> the library would resume one job's checkpoint for the other."""
+    from casrl.run import resolve_config
+    from casrl.spec import RunSpec
+
+    rs = {"env": "cartpole", "method": "casrl", "seed": 3, "episodes": 2, "preset": "smoke", "overrides": TINY,
+          "device": "cpu", "threads": 1}
+    spec = RunSpec(**rs)
+    fingerprint = json.dumps({"spec": spec.model_dump(exclude={"device", "threads"}), "config": resolve_config(spec).model_dump()}, sort_keys=True)
+    assert run_key(rs) == hashlib.sha256(fingerprint.encode()).hexdigest()
+    assert run_key({**rs, "device": "cuda", "threads": 8}) == run_key(rs)  # where it runs is not what it computes
+    assert run_key({**rs, "seed": 4}) != run_key(rs)
+    assert run_key({**rs, "overrides": {**TINY, "cem.population": 41}}) != run_key(rs)
+
+
+def test_resubmission_runs_only_what_is_missing(client: TestClient, settings: Settings) -> None:
+    db = Database.from_url(settings.resolved_database_url)
+    first = client.post("/experiments", json=SPEC)
+    assert first.status_code == 201 and first.json()["reuse"] == {"added": 2, "adopted": 0}
+    exp_id = first.json()["id"]
+    j0, j1 = (j["id"] for j in first.json()["jobs"])
+    assert queued_ids(settings) == sorted([f"{j0}-a1", f"{j1}-a1"])
+    record = {"phase": "adapt", "episode": 0, "cell": None, "params": {}, "metrics": {"return": 7.0, "violation_rate": 0.25}}
+    with db.write() as s:
+        t.claim(s, j0, 1, "w")
+        write_records(s, exp_id, j0, [record])
+        t.finish(s, j0, 1, {})
+        t.claim(s, j1, 1, "w")
+        t.fail(s, j1, 1, "FloatingPointError: boom", None)
+
+    second = client.post("/experiments", json=SPEC)
+    assert second.status_code == 200 and second.json()["id"] == exp_id and second.json()["created"] is False
+    assert second.json()["reuse"] == {"kept": 1, "resumed": 1, "added": 0, "in_flight": 0}
+    assert queued_ids(settings) == sorted([f"{j0}-a1", f"{j1}-a1", f"{j1}-a2"])  # only the failed job, once more
+    with db.read() as s:
+        assert (s.get(Job, j0).status, s.get(Job, j0).attempt) == ("finished", 1)
+        assert (s.get(Job, j1).status, s.get(Job, j1).attempt) == ("queued", 2)
+
+    third = client.post("/experiments", json=SPEC)  # nothing is missing now: nothing is enqueued
+    assert third.json()["reuse"] == {"kept": 1, "resumed": 0, "added": 0, "in_flight": 1}
+    assert len(queued_ids(settings)) == 3
+
+    more = client.post("/experiments", json={**SPEC, "seeds": 3})  # the same study with one more seed
+    assert more.status_code == 200 and more.json()["id"] == exp_id
+    assert more.json()["reuse"] == {"kept": 1, "resumed": 0, "added": 1, "in_flight": 1}
+    assert more.json()["job_count"] == 3 and more.json()["spec"]["seeds"] == 3
+    assert len(queued_ids(settings)) == 4
+
+    other = client.post("/experiments", json={**SPEC, "name": "elsewhere"})  # another study, same jobs
+    assert other.status_code == 201 and other.json()["id"] != exp_id
+    assert other.json()["reuse"] == {"added": 1, "adopted": 1}
+    adopted = next(j for j in other.json()["jobs"] if j["seed"] == 0)
+    assert adopted["status"] == "finished" and metric_count(db, adopted["id"]) == metric_count(db, j0) == 2
+    assert len(queued_ids(settings)) == 5  # seed 1 of the new study only
+
+    changed = client.post("/experiments", json={**SPEC, "overrides": {**TINY, "cem.population": 41}})
+    assert changed.status_code == 201 and changed.json()["id"] != exp_id  # a new configuration is new work
+    assert changed.json()["reuse"] == {"added": 2, "adopted": 0}
+
+
+@pytest.mark.timeout(240)
+def test_a_real_worker_never_reruns_finished_work_and_resumes_a_cancelled_job(
+    tmp_path: Path, sqlite_url: str, redis_url: str
+) -> None:
+    """One database is enough here (the HTTP test above runs on both): the point is the real run."""
+    settings = make_settings(tmp_path, sqlite_url, redis_url)
+    db = Database.from_url(settings.resolved_database_url)
+    spec = {**SPEC, "name": "resume", "episodes": 40}
+    with TestClient(create_app(settings)) as client:
+        _cancel_and_resume(client, settings, db, spec)
+
+
+def _cancel_and_resume(client: TestClient, settings: Settings, db: Database, spec: dict) -> None:
+    first = client.post("/experiments", json=spec).json()
+    j0, j1 = (j["id"] for j in first["jobs"])
+
+    def job(job_id: str) -> Job:
+        with db.read() as s:
+            return s.get(Job, job_id)
+
+    worker = start_worker(settings)
+    try:
+        wait_until(lambda: job(j0).status == "finished", 120, 0.2, "seed 0 to finish")
+        wait_until(lambda: job(j1).status == "running" and metric_count(db, j1) > 0 and job(j1).episodes_done >= 3, 60, 0.05,
+                   "seed 1 to be a few episodes in")
+        assert client.post(f"/jobs/{j1}/cancel").status_code == 200
+        wait_until(lambda: job(j1).status == "cancelled", 60, 0.1, "seed 1 to stop")
+        done_before, rows_before, rows_j0 = job(j1).episodes_done, metric_count(db, j1), metric_count(db, j0)
+        assert 0 < done_before < job(j1).episodes_total
+
+        again = client.post("/experiments", json=spec).json()
+        assert again["id"] == first["id"] and again["reuse"] == {"kept": 1, "resumed": 1, "added": 0, "in_flight": 0}
+        wait_until(lambda: job(j1).status == "finished", 120, 0.2, "seed 1 to finish after resuming")
+    finally:
+        out = stop_process(worker)
+    resumed = job(j1)
+    assert resumed.attempt == 2, out[-2000:]
+    assert resumed.summary["resumed_from"] >= done_before - 1 > 0  # from its checkpoint, not from scratch
+    assert metric_count(db, j1) > rows_before
+    finished = job(j0)
+    assert (finished.attempt, metric_count(db, j0)) == (1, rows_j0)  # never re-run
+    assert not any(i.startswith(j0) for i in queued_ids(settings) if not i.endswith("-a1"))
