@@ -1,12 +1,19 @@
-"""The constrained CEM planner driven by the TRUE cart-pole dynamics (no learned model).
+"""The constrained planner driven by the TRUE cart-pole dynamics (no learned model).
 
 A diagnostic, not a method: it separates what the planner can do from what the learned
 models let it do.  With exact, deterministic predictions the same objective (augmented
 return with the [-10 deg, 225 deg] constraint, lambda, CVaR) must swing up and balance
 without violations; whatever CASRL falls short of this is model error and the
-risk-aversion it induces (delta = 0 over stochastic particles).
+risk-aversion it induces.
 
     python bench/oracle_planner.py [--population 200] [--horizon 20] [--params l=0.6,p_m=0.6,c_m=0.6]
+    python bench/oracle_planner.py --compare reference study [--seeds 5]
+
+``--compare`` runs named planner presets (the optimiser settings of ``reference`` and
+``study``) on the same seeds and prints a JSON last line
+``{"reference": {"return", "violation_rate", "model_rows"}, "study": {...}}``, where
+``model_rows`` is the number of model rows one control step evaluates (particles x
+candidates x horizon x iterations): the compute a learned model would be asked for.
 """
 
 from __future__ import annotations
@@ -19,21 +26,13 @@ import time
 import numpy as np
 import torch
 
+from casrl.config import PLANNER_PRESETS
 from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv, CartPoleTask, rk4_step
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--population", type=int, default=200)
-    ap.add_argument("--iterations", type=int, default=5)
-    ap.add_argument("--horizon", type=int, default=20)
-    ap.add_argument("--params", default="l=0.6,p_m=0.6,c_m=0.6")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    params = {k: float(v) for k, v in (kv.split("=") for kv in args.params.split(","))}
+def episode(cem: CEMConfig, horizon: int, params: dict[str, float], seed: int) -> dict[str, float]:
     env = CartPoleSwingUpEnv()
 
     def step(learned, prior, act):
@@ -43,11 +42,9 @@ def main() -> None:
 
         return f(learned), (f(prior) if prior is not None else None)
 
-    cfg = PlannerConfig(horizon=args.horizon, particles=1, dtype="float32")
-    cem = CEMConfig(population=args.population, elites=max(2, args.population // 10), iterations=args.iterations)
-    planner = MPCPlanner(CartPoleTask(), cem, cfg, torch.Generator().manual_seed(args.seed), 1, torch.device("cpu"))
-    print(f"config: {cem.model_dump()} {cfg.model_dump()} params={params} threads={torch.get_num_threads()} cpus={os.cpu_count()}")
-    obs, _ = env.reset(seed=args.seed, options={"params": params})
+    cfg = PlannerConfig(horizon=horizon, particles=1, dtype="float32")
+    planner = MPCPlanner(CartPoleTask(), cem, cfg, torch.Generator().manual_seed(seed), 1, torch.device("cpu"))
+    obs, _ = env.reset(seed=seed, options={"params": params})
     ret, cost, thetas, t0 = 0.0, 0, [], time.perf_counter()
     for _ in range(env.episode_steps):
         a = planner.plan(torch.as_tensor(obs), step, with_prior=False).numpy()
@@ -55,11 +52,59 @@ def main() -> None:
         ret += r
         cost += int(info["cost"])
         thetas.append(float(np.rad2deg(obs[2])))
-    print(json.dumps({
-        "benchmark": "oracle_planner", "return": round(ret, 2), "violations": cost,
+    return {
+        "return": round(ret, 2), "violations": cost, "violation_rate": cost / env.episode_steps,
         "theta_min_deg": round(min(thetas), 1), "theta_max_deg": round(max(thetas), 1),
         "ms_per_step": round(1000 * (time.perf_counter() - t0) / env.episode_steps, 1),
-    }))
+    }
+
+
+def preset_planner(name: str, overrides: dict[str, float]) -> tuple[CEMConfig, int, int]:
+    """(CEM settings, horizon, particles) of a planner preset, with ``--set``-style overrides."""
+    p = PLANNER_PRESETS[name]
+    cem = CEMConfig.model_validate({**p["cem"], **{k[4:]: v for k, v in overrides.items() if k.startswith("cem.")}})
+    return cem, int(p["planner"]["horizon"]), int(p["planner"]["particles"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--population", type=int, default=200)
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--params", default="l=0.6,p_m=0.6,c_m=0.6")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--compare", nargs="+", choices=sorted(PLANNER_PRESETS), help="planner presets to compare")
+    ap.add_argument("--seeds", type=int, default=5, help="episodes (seeds) per preset with --compare")
+    ap.add_argument("--set", nargs="*", default=[], help="cem.KEY=VALUE overrides applied to every compared preset")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    params = {k: float(v) for k, v in (kv.split("=") for kv in args.params.split(","))}
+    overrides = {k: (float(v) if "." in v else int(v)) if v.replace(".", "").isdigit() else v
+                 for k, v in (kv.split("=", 1) for kv in args.set)}
+    if not args.compare:
+        cem = CEMConfig(population=args.population, elites=max(2, args.population // 10), iterations=args.iterations)
+        print(f"config: {cem.model_dump()} horizon={args.horizon} params={params} threads={torch.get_num_threads()} cpus={os.cpu_count()}")
+        print(json.dumps({"benchmark": "oracle_planner", **episode(cem, args.horizon, params, args.seed)}))
+        return
+    out = {}
+    for name in args.compare:
+        cem, horizon, particles = preset_planner(name, overrides)
+        print(f"{name}: {cem.model_dump()} horizon={horizon} params={params} seeds={args.seeds}")
+        eps = [episode(cem, horizon, params, s) for s in range(args.seeds)]
+        for s, e in enumerate(eps):
+            print(f"  seed {s}: {e}")
+        out[name] = {
+            "return": round(float(np.mean([e["return"] for e in eps])), 2),
+            "return_min": min(e["return"] for e in eps),
+            "violation_rate": float(np.mean([e["violation_rate"] for e in eps])),
+            "model_rows": particles * sum(cem.populations()) * horizon,
+            "ms_per_step": round(float(np.mean([e["ms_per_step"] for e in eps])), 1),
+        }
+    if len(args.compare) >= 2:
+        a, b = args.compare[:2]
+        out["ratio"] = {"return": round(out[b]["return"] / out[a]["return"], 3),
+                        "model_rows": round(out[b]["model_rows"] / out[a]["model_rows"], 4)}
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

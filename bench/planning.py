@@ -85,7 +85,7 @@ def planner_flops(cfg, in_dim: int, obs_dim: int) -> float:
     def mlp(sizes):
         return sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
-    rows = cfg.cem.population * cfg.planner.particles
+    rows = cfg.cem.population * cfg.planner.particles  # nominal: every particle, no row shared
     h = mlp([in_dim, *cfg.ensemble.hidden, 2 * obs_dim])
     a = cfg.anp
     query = mlp([in_dim, *a.hidden, a.det_dim])
@@ -95,9 +95,14 @@ def planner_flops(cfg, in_dim: int, obs_dim: int) -> float:
     return 2.0 * per_row * rows * cfg.planner.horizon * cfg.cem.iterations
 
 
-def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None) -> dict:
+def bench(
+    env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None, planner: str = "reference"
+) -> dict:
     torch.set_num_threads(threads)
-    spec = RunSpec(env=env_name, method=method, preset="paper", overrides={**REFERENCE, "planner.dtype": dtype, **(extra or {})})
+    if planner == "reference":
+        spec = RunSpec(env=env_name, method=method, preset="paper", overrides={**REFERENCE, "planner.dtype": dtype, **(extra or {})})
+    else:
+        spec = RunSpec(env=env_name, method=method, preset="study", overrides={"planner.dtype": dtype, **(extra or {})})
     cfg = resolve_config(spec)
     task = make_task(env_name)
     env = make_env(env_name)
@@ -129,9 +134,10 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
     breakdown = {k: round(1000 * totals[k], 1) for _, _, k in COMPONENTS}
     breakdown["other"] = round(1000 * total - sum(breakdown.values()), 1)
     # the FLOP model counts h on learned + prior rows and g on learned rows: the CASRL family
-    flops = planner_flops(cfg, m.in_dim, task.obs_dim) if method.startswith("casrl") and method != "casrl-no-prior" else None
+    nominal = method.startswith("casrl") and method != "casrl-no-prior" and planner == "reference"
+    flops = planner_flops(cfg, m.in_dim, task.obs_dim) if nominal else None
     return {
-        "env": env_name, "method": method, "threads": threads, "dtype": dtype,
+        "env": env_name, "method": method, "planner": planner, "threads": threads, "dtype": dtype,
         "compute_dtype": str(m.planner.compute_dtype).replace("torch.", ""),
         "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
         "cpu_ms_per_step_median": round(1000 * float(np.median(cpu)), 1),
@@ -140,31 +146,51 @@ def bench(env_name: str, threads: int, dtype: str, steps: int, method: str = "ca
     }
 
 
+def cpu_flags() -> list[str]:
+    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
+    except OSError:
+        return []
+    return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--env", default="cartpole")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--dtype", nargs="+", default=["float32", "bfloat16"])
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--planner", choices=["reference", "study"], default="reference",
+                    help="study also times the reference configuration in the same run, for the ratio")
+    ap.add_argument("--reference-steps", type=int, default=2, help="steps of the same-run reference (with --planner study)")
     ap.add_argument("--methods", nargs="+", default=["casrl"],
                     help="model-based methods to time, e.g. casrl casrl-no-prior pets maml")
     args = ap.parse_args()
-    print(f"config: {REFERENCE} env={args.env}")
+    print(f"config: planner={args.planner} reference={REFERENCE} env={args.env}")
     print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, torch {torch.__version__}")
+    print(f"cpu flags: {' '.join(cpu_flags())}")
     results = []
     for threads in args.threads:
         torch.set_num_threads(threads)
         base = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
+        print(f"threads={threads} matmul GFLOP/s: {base}")
         for method in args.methods:
             for dtype in args.dtype:
-                r = bench(args.env, threads, dtype, args.steps, method=method)
+                r = bench(args.env, threads, dtype, args.steps, method=method, planner=args.planner)
                 r["matmul_gflops_same_dtype"] = round(base[r["compute_dtype"]], 1)
                 if r["achieved_gflops"] is not None:
                     r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
+                if args.planner == "study":
+                    ref = bench(args.env, threads, dtype, args.reference_steps, method=method, planner="reference")
+                    r["reference_ms_per_step_median"] = ref["ms_per_step_median"]
+                    r["fraction_of_reference"] = round(r["ms_per_step_median"] / ref["ms_per_step_median"], 4)
                 print(r)
                 results.append(r)
     best2 = min((r["ms_per_step_median"] for r in results if r["threads"] == 2 and r["method"] == "casrl"), default=None)
-    print(json.dumps({"benchmark": "planning", "target_ms_2_threads": 150, "best_ms_2_threads": best2, "results": results}))
+    print(json.dumps({"benchmark": "planning", "planner": args.planner, "cpu_flags": cpu_flags(),
+                      "best_ms_2_threads": best2, "results": results}))
 
 
 if __name__ == "__main__":

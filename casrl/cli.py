@@ -33,7 +33,7 @@ def train(
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
     episodes: Annotated[int | None, typer.Option(help="adaptive episodes (default: the preset's)")] = None,
     out: Annotated[Path, typer.Option(help="output directory: metrics.jsonl and checkpoints/")] = Path("runs/default"),
-    preset: Annotated[str, typer.Option(help="smoke | paper")] = "smoke",
+    preset: Annotated[str, typer.Option(help="smoke | paper | study")] = "smoke",
     set_: Annotated[list[str] | None, typer.Option("--set", help="config override key=value (repeatable)")] = None,
     device: Annotated[str, typer.Option(help="cpu | cuda | cuda:N | auto")] = "cpu",
     threads: Annotated[int | None, typer.Option(help="torch intra-op threads")] = None,

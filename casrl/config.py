@@ -12,7 +12,7 @@ import copy
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import PlannerConfig
@@ -28,7 +28,7 @@ class EnvConfig(_Strict):
 
 
 class EnsembleConfig(_Strict):
-    members: int = Field(5, ge=1)
+    members: int = Field(5, ge=1, le=100)
     hidden: list[int] = Field(default_factory=lambda: [200, 200, 200])
     lr: float = Field(1e-3, gt=0)
     weight_decay: float = Field(1e-5, ge=0)
@@ -36,17 +36,32 @@ class EnsembleConfig(_Strict):
     max_grad_steps: int | None = Field(2000, ge=1, description="cap on gradient steps per fit")
     batch_size: int = Field(256, ge=1)
     holdout: float = Field(0.1, ge=0, lt=1)
+    patience: int | None = Field(
+        None, ge=1, description="early stopping: epochs without a better holdout NLL before stopping (None = off); "
+        "the best weights are kept"
+    )
 
 
 class ANPConfig(_Strict):
+    @model_validator(mode="after")
+    def _heads_divide(self) -> ANPConfig:
+        if self.det_dim % self.heads or self.latent_dim % self.heads:
+            raise ValueError(f"anp.heads ({self.heads}) must divide anp.det_dim ({self.det_dim}) and anp.latent_dim ({self.latent_dim})")
+        return self
+
     hidden: list[int] = Field(default_factory=lambda: [128, 128])
     latent_dim: int = Field(8, ge=1)
     det_dim: int = Field(8, ge=1)
     heads: int = Field(2, ge=1)
     lr: float = Field(2e-4, gt=0)
     updates_per_episode: int = Field(100, ge=0)
+    min_total_updates: int = Field(
+        0, ge=0, description="floor on g's adaptive updates over the run: per episode at least ceil(floor / adapt_episodes)"
+    )
     batch_episodes: int = Field(8, ge=1)
-    max_context: int = Field(100, ge=2)
+    max_context: int | None = Field(
+        100, ge=2, le=100_000, description="largest training context; None = planner.context_size (train as you plan)"
+    )
     extra_targets: int = Field(50, ge=0)
     replay_episodes: int = Field(100, ge=1)
     prioritized: bool = True
@@ -57,6 +72,13 @@ class ANPConfig(_Strict):
 class PretrainConfig(_Strict):
     random_episodes: int = Field(3, ge=0, description="uniform-random-action episodes in T_pre")
     mpc_episodes: int = Field(3, ge=0, description="unconstrained MPC episodes on h in T_pre")
+    constrained_mpc_episodes: int = Field(
+        0, ge=0, description="then MPC episodes on h with the state constraint on, so the data also hold safe balancing"
+    )
+
+    @property
+    def episodes(self) -> int:
+        return self.random_episodes + self.mpc_episodes + self.constrained_mpc_episodes
 
 
 class EvalConfig(_Strict):
@@ -70,13 +92,19 @@ class EvalConfig(_Strict):
 class Config(_Strict):
     env: EnvConfig = Field(default_factory=EnvConfig)
     pretrain: PretrainConfig = Field(default_factory=PretrainConfig)
-    adapt_episodes: int = Field(30, ge=0)
+    adapt_episodes: int = Field(30, ge=0, le=100_000)
     eval: EvalConfig = Field(default_factory=EvalConfig)
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
     anp: ANPConfig = Field(default_factory=ANPConfig)
     cem: CEMConfig = Field(default_factory=CEMConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     method: dict[str, Any] = Field(default_factory=dict, description="method-specific settings")
+
+    @model_validator(mode="after")
+    def _train_as_you_plan(self) -> Config:
+        if self.anp.max_context is None:
+            self.anp.max_context = max(2, self.planner.context_size)
+        return self
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -104,6 +132,32 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+#: planner budgets by name.  ``reference`` is the paper-scale planner (CEM, 500 x 20 particles);
+#: ``study`` is the budget chosen by measurement for experiments on a few CPU cores (see
+#: docs/results.md: same oracle return at ~1/50 of the compute)
+PLANNER_PRESETS: dict[str, dict[str, Any]] = {
+    "reference": {
+        "cem": {"kind": "cem", "population": 500, "elites": 50, "iterations": 5},
+        "planner": {"horizon": 20, "particles": 20, "context_size": 200},
+    },
+    "study": {
+        "cem": {"kind": "icem", "population": 80, "elites": 10, "iterations": 3, "execute": "elite_mean", "noise_beta": 0.0},
+        "planner": {
+            "horizon": 20, "particles": 5, "context_size": 200,
+            "learned_propagation": "member_mean", "prior_propagation": "member_mean",
+            "common_random_numbers": True,
+        },
+    },
+}
+
+#: the documented deviations from the paper that the ``study`` preset makes besides its
+#: planner (each is a named config value; docs/deviations.md lists them with their ablations)
+STUDY_DEVIATIONS: dict[str, Any] = {
+    "pretrain": {"random_episodes": 5, "mpc_episodes": 5, "constrained_mpc_episodes": 5},
+    "ensemble": {"epochs": 200, "max_grad_steps": 20_000, "patience": 10},
+    "anp": {"max_context": None, "min_total_updates": 3000},
+}
+
 #: per-environment preset tweaks, applied after PRESETS[preset]
 ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cartpole": {"paper": {"anp": {"lr": 2e-4}}},
@@ -122,6 +176,12 @@ def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
         else:
             out[k] = copy.deepcopy(v)
     return out
+
+
+PRESETS["study"] = deep_merge(deep_merge(PRESETS["paper"], PLANNER_PRESETS["study"]), STUDY_DEVIATIONS)
+PresetName = Literal["smoke", "paper", "study"]
+#: a preset that is another plus deviations takes that one's env and method tweaks
+PRESET_FAMILY: dict[str, str] = {"study": "paper"}
 
 
 def dotted_to_nested(overrides: dict[str, Any]) -> dict[str, Any]:
@@ -160,10 +220,11 @@ def build_config(
 ) -> Config:
     data: dict[str, Any] = {}
     data = deep_merge(data, PRESETS[preset])
-    data = deep_merge(data, ENV_PRESETS.get(env, {}).get(preset, {}))
+    family = PRESET_FAMILY.get(preset, preset)  # env and method tweaks keyed by "paper" serve "study" too
+    data = deep_merge(data, ENV_PRESETS.get(env, {}).get(family, {}))
     if method_preset:
         data = deep_merge(data, method_preset.get("all", {}))
-        data = deep_merge(data, method_preset.get(preset, {}))
+        data = deep_merge(data, method_preset.get(family, {}))
     data = deep_merge(data, dotted_to_nested(overrides or {}))
     if episodes is not None:
         data["adapt_episodes"] = episodes

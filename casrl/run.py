@@ -54,7 +54,7 @@ def build_schedule(cfg: Config, env: str, seed: int, pretrains: bool) -> list[Ep
     space = disturbance_space(env)
     plans: list[EpisodePlan] = []
     if pretrains:
-        n_pre = cfg.pretrain.random_episodes + cfg.pretrain.mpc_episodes
+        n_pre = cfg.pretrain.episodes
         for i in range(n_pre):
             plans.append(EpisodePlan("pretrain", i, None, space.nominal(), _seed(seed, 0, i)))
     for i in range(cfg.adapt_episodes):
@@ -131,7 +131,7 @@ def resolve_config(spec: RunSpec) -> Config:
     """The full configuration of a run; raises ValueError/ValidationError on any bad key."""
     cls = method_class(spec.method)
     cfg = build_config(spec.env, spec.preset, cls.preset, spec.overrides, spec.episodes)
-    cls.validate_settings(cfg.method)
+    cls.validate_config(cfg)
     return cfg
 
 

@@ -11,6 +11,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from casrl.config import PresetName
+
 
 class RunSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -19,7 +21,7 @@ class RunSpec(BaseModel):
     method: str = Field("casrl", description="method name, see casrl.available_methods()")
     seed: int = Field(0, ge=0, le=2**31 - 1)
     episodes: int | None = Field(None, ge=0, le=100_000, description="adaptive episodes; None keeps the preset's")
-    preset: Literal["smoke", "paper"] = "smoke"
+    preset: PresetName = Field("smoke", description="smoke (seconds), paper (the paper's settings), study (paper + study planner)")
     overrides: dict[str, Any] = Field(default_factory=dict, description="dotted config keys -> values")
     device: str = Field("cpu", description="'cpu', 'cuda', 'cuda:N' or 'auto'")
     threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads")

@@ -382,6 +382,15 @@ class CartPoleTask(TaskSpec):
         d2 = (x - l * torch.sin(th)) ** 2 + (l - l * torch.cos(th)) ** 2
         return torch.exp(-d2 / (l * l))
 
+    def regions(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``upright`` (within 20 deg of the top), ``hanging`` (within 20 deg of the bottom), ``swinging``."""
+        th = self._float(obs)[..., 2]
+        up = torch.remainder(th + math.pi, 2 * math.pi) - math.pi  # 0 = upright
+        near = math.radians(20.0)
+        upright = up.abs() < near
+        hanging = (math.pi - up.abs()) < near
+        return {"upright": upright, "swinging": ~(upright | hanging), "hanging": hanging}
+
     def unsafe(self, obs: torch.Tensor) -> torch.Tensor:
         """``theta`` outside ``[-10 deg, 225 deg]``, compared in the observation's dtype."""
         obs = self._float(obs)

@@ -63,6 +63,15 @@ class TaskSpec(ABC):
     def unsafe(self, obs: torch.Tensor) -> torch.Tensor:
         """Boolean ``(...)``: the state lies outside the known safe set S_safe."""
 
+    def regions(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Named boolean masks over states, for model errors reported by state region.
+
+        An i.i.d. holdout split averages over where the data happen to be; a planner
+        fails where the model is poor, so diagnostics report each region apart.
+        Empty by default.
+        """
+        return {}
+
     def unsafe_np(self, obs) -> bool:
         """Convenience for one numpy state (buffers label transitions with it)."""
         return bool(self.unsafe(torch.as_tensor(obs, dtype=torch.float32)).item())

@@ -35,6 +35,15 @@ class Method(ABC):
         elif settings:
             raise ValueError(f"method {cls.name!r} takes no method.* settings, got {sorted(settings)}")
 
+    @classmethod
+    def validate_config(cls, cfg: Config) -> None:
+        """Cross-field rules that depend on the method, checked when the config is resolved.
+
+        Everything a constructor would reject must be rejected here, so a service
+        answers 422 at submission instead of a worker failing minutes later.
+        """
+        cls.validate_settings(cfg.method)
+
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         self.cfg, self.task, self.device, self.seed = cfg, task, device, seed
         self.generator = torch.Generator(device="cpu").manual_seed(seed)

@@ -25,6 +25,16 @@ from casrl.planning.rollout import JointStep, StepFn
 
 class CASRL(ModelBasedMethod):
     name = "casrl"
+    learned_latent = True
+
+    @classmethod
+    def validate_config(cls, cfg: Config) -> None:
+        super().validate_config(cfg)
+        if cfg.planner.learned_propagation == "ensemble_mean":
+            raise ValueError(
+                "planner.learned_propagation=ensemble_mean is not defined for casrl: its learned particles carry "
+                "their own latent z, so each would need every member's pass; use member_mean or sampled"
+            )
 
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
@@ -89,28 +99,63 @@ class CASRL(ModelBasedMethod):
     def learned_step(self, ctx: ANPContext) -> StepFn:
         """h + g: one h pass over learned and prior rows together, one g decode over learned rows.
 
-        The h snapshot and g's decoder (context, z, weights in the compute dtype) are
-        built once here, for the ~100 steps of this control step.
+        The h snapshot and g's decoder (context, weights in the compute dtype) are built
+        once here, for the ~100 steps of this control step.  One z per particle is drawn
+        here too and held over the horizon and every CEM iteration; with common random
+        numbers particle ``j`` of member ``e`` has the same z in every candidate.
         """
         layout = self.planner.layout
-        E, M = layout.members, layout.rows
-        z = self.g.sample_z(ctx, E * M, generator=self.dev_gen)  # one z per particle, held over the horizon
-        noise = self.cfg.anp.sample_noise
+        E, per = layout.members, layout.learned_per
+        pc = self.cfg.planner
+        pops = self.cfg.cem.populations()
+        crn = pc.common_random_numbers
+        n_z = E * per if crn else E * max(pops) * per
+        z_all = self.g.sample_z(ctx, n_z, generator=self.dev_gen)[0]  # one z per particle
+        z_all = z_all.view(E, 1 if crn else max(pops), per, -1)
+        noise = self.cfg.anp.sample_noise and pc.learned_propagation == "sampled"
         std = self.h.out_norm.std
         view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
-        decode = self.g.planning_decoder(ctx, z, self.planner.compute_dtype)
+        decode = self.g.planning_decoder(ctx, z_all.reshape(-1, z_all.shape[-1]), self.planner.compute_dtype)
+        z_rows: dict[int, torch.Tensor] = {}
 
-        def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
-            nxt, xn = self.ensemble_step(both, act, view)
-            resid, sigma = decode(xn[:, :m].reshape(E * m, -1))
+        def rows_z(m: int) -> torch.Tensor:
+            """z for ``E * m`` learned rows (member-major, then candidate, then particle)."""
+            if m not in z_rows:
+                pop = m // per
+                z = z_all.expand(E, pop, per, -1) if crn else z_all[:, :pop]
+                z_rows[m] = z.reshape(E * m, -1).to(self.planner.compute_dtype)
+            return z_rows[m]
+
+        def add_residual(nxt: torch.Tensor, resid: torch.Tensor, sigma: torch.Tensor, m: int) -> torch.Tensor:
+            resid = resid.view(E, m, -1)
             if noise:
-                resid = resid + sigma * torch.randn(resid.shape, generator=self.dev_gen, device=resid.device)
-            if nxt is both:  # untrained h returns its input: do not write into the caller's state
-                nxt = both.clone()
-            nxt[:, :m] += resid.view(E, m, -1) * std
+                resid = resid + sigma.view(E, m, -1) * self.noise_like(resid, per)
+            nxt[:, :m] += resid * std
             return nxt
 
-        return JointStep(step)
+        def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
+            nxt, xn = self.ensemble_step(both, act, view, m)
+            if nxt is both:  # untrained h returns its input: do not write into the caller's state
+                nxt = both.clone()
+            resid, sigma = decode(xn[:, :m].reshape(E * m, -1), rows_z(m))
+            return add_residual(nxt, resid, sigma, m)
+
+        def first(obs0: torch.Tensor, act0: torch.Tensor, lay, with_prior: bool) -> torch.Tensor:
+            # every row of a candidate has the same input: h per candidate and member, g's query
+            # and attention per candidate; only the decoder head sees the per-particle z
+            x0 = self.first_inputs(obs0, act0)  # (pop, in)
+            nxt = self.first_ensemble_step(obs0, x0, lay, with_prior, view)
+            m = lay.rows
+            xd = x0.to(decode.dtype)
+            att = decode.attention(xd) if not decode.generic else None
+            fan = lambda t: t[None, :, None].expand(E, lay.pop, per, t.shape[-1]).reshape(E * m, -1)  # noqa: E731
+            if att is None:
+                resid, sigma = decode(fan(x0), rows_z(m))
+            else:
+                resid, sigma = decode.head(fan(att), fan(xd), rows_z(m))
+            return add_residual(nxt, resid, sigma, m)
+
+        return JointStep(step, first if pc.first_step_once else None)
 
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
         if phase == "pretrain":
@@ -130,7 +175,12 @@ class CASRL(ModelBasedMethod):
             x = self.model_input(episode.obs, episode.act)
             self.h.in_norm.fit(x), self.h.out_norm.fit(episode.next_obs - episode.obs)
         self.replay.add(self._cache_xy(episode))
-        return self.train_g(self.replay.episodes, self.cfg.anp.updates_per_episode)
+        return self.train_g(self.replay.episodes, self.adapt_updates())
+
+    def adapt_updates(self) -> int:
+        """g's updates after one adaptive episode: the per-episode budget, raised to meet the run's floor."""
+        ac, n = self.cfg.anp, max(1, self.cfg.adapt_episodes)
+        return max(ac.updates_per_episode, -(-ac.min_total_updates // n))
 
     def end_phase(self, phase: str) -> None:
         if phase == "pretrain" and self.h_trained:

@@ -43,7 +43,7 @@ from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.meta import MetaDynamics, Params, sample_task_windows
-from casrl.planning.mpc import MPCPlanner
+from casrl.planning.mpc import NO_STATE_CONSTRAINTS, MPCPlanner
 from casrl.planning.rollout import StepFn
 
 
@@ -84,7 +84,8 @@ class MAML(ContextRecorder, Method):
         self.pretrain_data = EpisodicReplay(capacity=10_000)
         self.replay = EpisodicReplay(self.mc.replay_episodes)
         self.dev_gen = self.generator if device.type == "cpu" else torch.Generator(device=device).manual_seed(seed)
-        self.planner = MPCPlanner(task, cfg.cem, cfg.planner, self.dev_gen, 1, device)
+        # one deterministic network: every particle of a candidate is the same trajectory, so one row each
+        self.planner = MPCPlanner(task, cfg.cem, cfg.planner, self.dev_gen, 1, device, learned_per=1, prior_per=1)
         self.pretrain_episodes_done = 0
         self.trained = False
         self.norm_fitted = False
@@ -140,13 +141,9 @@ class MAML(ContextRecorder, Method):
             return self.random_action()
         with torch.no_grad():
             step = self.model_step(self.adapted_params())
-        pc = self.planner.cfg
-        saved = pc.learned_constraint
-        pc.learned_constraint = saved and phase != "pretrain"  # T_pre is not safety-critical
-        try:
-            action = self.planner.plan(torch.as_tensor(obs), step, with_prior=False)
-        finally:
-            pc.learned_constraint = saved
+        # T_pre is not safety-critical: no state constraint there
+        constraints = NO_STATE_CONSTRAINTS if phase == "pretrain" else None
+        action = self.planner.plan(torch.as_tensor(obs), step, with_prior=False, constraints=constraints)
         return action.cpu().numpy().astype(np.float32)
 
     # ---- learning -----------------------------------------------------------------

@@ -8,7 +8,7 @@ in what they learn after each episode.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -18,11 +18,22 @@ from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
-from casrl.planning.mpc import MPCPlanner
-from casrl.planning.rollout import JointStep, StepFn
+from casrl.planning.mpc import LEARNED_ONLY, NO_STATE_CONSTRAINTS, Constraints, MPCPlanner
+from casrl.planning.rollout import JointStep, ParticleLayout, StepFn
 
 
 class ModelBasedMethod(ContextRecorder, Method):
+    #: True when every learned particle carries its own latent draw (CASRL's z): its rows never dedupe
+    learned_latent: ClassVar[bool] = False
+
+    @classmethod
+    def validate_config(cls, cfg: Config) -> None:
+        super().validate_config(cfg)
+        if cfg.planner.particles % cfg.ensemble.members:
+            raise ValueError(
+                f"planner.particles ({cfg.planner.particles}) must be a multiple of ensemble.members ({cfg.ensemble.members})"
+            )
+
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
         torch.manual_seed(seed)  # module initialisation below draws from the global RNG
@@ -33,7 +44,13 @@ class ModelBasedMethod(ContextRecorder, Method):
         self.pretrain_data = EpisodicReplay(capacity=10_000)
         # random draws on the hot path come from a generator on the model's device
         self.dev_gen = self.generator if device.type == "cpu" else torch.Generator(device=device).manual_seed(seed)
-        self.planner = MPCPlanner(task, cfg.cem, cfg.planner, self.dev_gen, ec.members, device)
+        pc = cfg.planner
+        per = pc.particles // ec.members
+        self.planner = MPCPlanner(
+            task, cfg.cem, pc, self.dev_gen, ec.members, device,
+            learned_per=pc.distinct_per(pc.learned_propagation, per, latent=self.learned_latent),
+            prior_per=pc.distinct_per(pc.prior_propagation, per),
+        )
         self.pretrain_episodes_done = 0
         self.h_trained = False
         self.reset_context()
@@ -50,33 +67,93 @@ class ModelBasedMethod(ContextRecorder, Method):
         return obs.to(self.device) + mean.mean(0)
 
     def ensemble_step(
-        self, states: torch.Tensor, acts: torch.Tensor, view: PlanningEnsemble | None = None
+        self,
+        states: torch.Tensor,
+        acts: torch.Tensor,
+        view: PlanningEnsemble | None = None,
+        learned_rows: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample ``s' = s + delta`` from every member's Gaussian for ``(E, N, .)`` rows.
+        """Propagate ``s' = s + delta`` through every member for ``(E, N, .)`` rows.
 
-        Returns the next states and the standardised inputs (CASRL's g reuses them).
-        ``view`` (a :meth:`GaussianEnsemble.planning_view` built once per control step)
-        runs the networks in the planner's compute dtype without per-op casts.
+        Rows ``[0, learned_rows)`` form the learned block and the rest the prior block
+        (all rows are learned when ``learned_rows`` is None); each block is propagated
+        as ``planner.learned_propagation`` / ``prior_propagation`` say.  Returns the next
+        states and the standardised inputs (CASRL's g reuses them).  ``view`` (a
+        :meth:`GaussianEnsemble.planning_view` built once per control step) runs the
+        networks in the planner's compute dtype without per-op casts.
         """
         xn = self.h.in_norm.normalize(self.model_input(states, acts))
         if not self.h_trained:
             return states, xn
         mean, logvar = (view or self.h.forward_normalized)(xn)
-        eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
-        # mean + exp(logvar / 2) * eps, de-standardised: the same ops in the same order as
-        # out_norm.denormalize(mean + exp(0.5 * logvar) * eps), in place on one temporary
-        delta = logvar.mul(0.5).exp_().mul_(eps).add_(mean)
-        delta = delta.mul_(self.h.out_norm.std).add_(self.h.out_norm.mean)
-        return states + delta, xn
+        return states + self.propagate(mean, logvar, learned_rows), xn
+
+    def propagate(self, mean: torch.Tensor, logvar: torch.Tensor, learned_rows: int | None) -> torch.Tensor:
+        """Standardised member outputs -> raw state changes, block by block (see :meth:`ensemble_step`)."""
+        pc = self.cfg.planner
+        n = mean.shape[1]
+        m = n if learned_rows is None else learned_rows
+        blocks = [(0, m, pc.learned_propagation, self.planner.layout.learned_per)]
+        if m < n:
+            blocks.append((m, n, pc.prior_propagation, self.planner.layout.prior_per))
+        norm = self.h.out_norm
+        if all(b[2] == "sampled" for b in blocks) and not pc.common_random_numbers:
+            eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
+            # mean + exp(logvar / 2) * eps, de-standardised: the same ops in the same order as
+            # out_norm.denormalize(mean + exp(0.5 * logvar) * eps), in place on one temporary
+            delta = logvar.mul(0.5).exp_().mul_(eps).add_(mean)
+            return delta.mul_(norm.std).add_(norm.mean)
+        parts = []
+        for a, b, mode, per in blocks:
+            mu = mean[:, a:b]
+            if mode == "sampled":
+                eps = self.noise_like(mu, per)
+                parts.append(logvar[:, a:b].mul(0.5).exp_().mul_(eps).add_(mu))
+            elif mode == "ensemble_mean":
+                parts.append(mu.mean(0, keepdim=True).expand_as(mu))
+            else:
+                parts.append(mu)
+        delta = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
+        return delta * norm.std + norm.mean
+
+    def noise_like(self, x: torch.Tensor, per: int) -> torch.Tensor:
+        """Standard normal noise for ``(E, pop * per, D)`` rows; with common random numbers, particle
+        ``j`` of member ``e`` draws the same noise for every candidate."""
+        if not self.cfg.planner.common_random_numbers:
+            return torch.randn(x.shape, generator=self.dev_gen, device=x.device)
+        E, n, D = x.shape
+        eps = torch.randn(E, 1, per, D, generator=self.dev_gen, device=x.device)
+        return eps.expand(E, n // per, per, D).reshape(E, n, D)
+
+    def first_inputs(self, obs0: torch.Tensor, act0: torch.Tensor) -> torch.Tensor:
+        """Standardised model inputs of the first horizon step: one row per candidate ``(pop, in)``."""
+        return self.h.in_norm.normalize(self.model_input(obs0.expand(act0.shape[0], -1), act0))
+
+    def first_ensemble_step(
+        self, obs0: torch.Tensor, x0: torch.Tensor, layout: ParticleLayout, with_prior: bool, view: PlanningEnsemble | None
+    ) -> torch.Tensor:
+        """The first horizon step: the networks run once per candidate and member, then rows fan out."""
+        E, pop = layout.members, x0.shape[0]
+        rows = layout.rows + (layout.prior_rows if with_prior else 0)
+        if not self.h_trained:
+            return obs0.expand(E, rows, -1).clone()
+        mean, logvar = (view or self.h.forward_normalized)(x0.expand(E, pop, -1))
+        pers = [layout.learned_per] + ([layout.prior_per] if with_prior else [])
+        fan = [torch.cat([x.repeat_interleave(k, 1) for k in pers], 1) if len(pers) > 1 else x.repeat_interleave(pers[0], 1)
+               for x in (mean, logvar)]
+        return obs0 + self.propagate(fan[0], fan[1], layout.rows if with_prior else None)
 
     def h_step(self) -> StepFn:
         """The ensemble alone, on learned and prior rows together (:class:`JointStep`)."""
         view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
 
         def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
-            return self.ensemble_step(both, act, view)[0]
+            return self.ensemble_step(both, act, view, m)[0]
 
-        return JointStep(step)
+        def first(obs0: torch.Tensor, act0: torch.Tensor, layout: ParticleLayout, with_prior: bool) -> torch.Tensor:
+            return self.first_ensemble_step(obs0, self.first_inputs(obs0, act0), layout, with_prior, view)
+
+        return JointStep(step, first if self.cfg.planner.first_step_once else None)
 
     # ---- acting -------------------------------------------------------------------
     def begin_episode(self, phase: str) -> None:
@@ -84,20 +161,19 @@ class ModelBasedMethod(ContextRecorder, Method):
         self.reset_context()
 
     def pretrain_act(self, obs: np.ndarray) -> np.ndarray:
-        """Random episodes first, then MPC on h with every constraint off (T_pre is not safety-critical)."""
-        if self.pretrain_episodes_done < self.cfg.pretrain.random_episodes or not self.h_trained:
+        """Random episodes, then MPC on h: unconstrained (T_pre is not safety-critical, so the data
+        cover unsafe states), then with h's own constraint (so they also hold the safe balancing)."""
+        pre = self.cfg.pretrain
+        done = self.pretrain_episodes_done
+        if done < pre.random_episodes or not self.h_trained:
             return self.random_action()
-        return self.plan(obs, self.h_step(), with_prior=False, constrained=False)
+        constraints = NO_STATE_CONSTRAINTS if done < pre.random_episodes + pre.mpc_episodes else LEARNED_ONLY
+        return self.plan(obs, self.h_step(), with_prior=False, constraints=constraints)
 
-    def plan(self, obs: np.ndarray, step: StepFn, with_prior: bool, constrained: bool = True) -> np.ndarray:
-        pc = self.planner.cfg
-        saved = (pc.learned_constraint, pc.prior_constraint)
-        if not constrained:
-            pc.learned_constraint = pc.prior_constraint = False
-        try:
-            action = self.planner.plan(torch.as_tensor(obs), step, with_prior)
-        finally:
-            pc.learned_constraint, pc.prior_constraint = saved
+    def plan(
+        self, obs: np.ndarray, step: StepFn, with_prior: bool, constraints: Constraints | None = None
+    ) -> np.ndarray:
+        action = self.planner.plan(torch.as_tensor(obs), step, with_prior, constraints)
         return action.cpu().numpy().astype(np.float32)
 
     # ---- learning -----------------------------------------------------------------
@@ -106,9 +182,18 @@ class ModelBasedMethod(ContextRecorder, Method):
         x = self.model_input(obs, act).to(self.device)
         y = (nxt - obs).to(self.device)
         ec = self.cfg.ensemble
-        rep = self.h.fit(x, y, self.h_opt, ec.epochs, ec.batch_size, ec.holdout, self.generator, ec.max_grad_steps)
+        rep = self.h.fit(
+            x, y, self.h_opt, ec.epochs, ec.batch_size, ec.holdout, self.generator, ec.max_grad_steps, ec.patience
+        )
         self.h_trained = True
-        return {"h_train_nll": rep.train_nll, "h_holdout_nll": rep.holdout_nll, "h_holdout_mse": rep.holdout_mse}
+        out = {"h_train_nll": rep.train_nll, "h_holdout_nll": rep.holdout_nll, "h_holdout_mse": rep.holdout_mse,
+               "h_epochs": float(rep.epochs)}
+        if rep.holdout_idx is not None and rep.holdout_idx.numel():
+            hold = rep.holdout_idx
+            for name, mask in self.task.regions(obs[hold]).items():
+                if bool(mask.any()):
+                    out[f"h_holdout_mse_{name}"] = self.h.evaluate(x[hold][mask.to(x.device)], y[hold][mask.to(y.device)])[1]
+        return out
 
     def end_pretrain_episode(self, episode: Episode) -> dict[str, float]:
         self.pretrain_data.add(episode)

@@ -483,23 +483,28 @@ class PlanningDecoder:
         att = out[:, :dk] / out[:, dk:].clamp_min(1e-30)  # (H, dv, N)
         return att.permute(2, 0, 1).reshape(n, heads * dk)
 
-    def head(self, att: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    def head(self, att: Tensor, x: Tensor, z: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Attention outputs and compute-dtype rows -> float32 mean and sigma (decoder MLP)."""
         att = att.to(self.dtype)
+        z = self.z if z is None else z.to(self.dtype)
         r = att if self.w_o is None else F.linear(att, self.w_o)
-        mean, raw = split_last(self._run(torch.cat([r, self.z, x], -1), self.dec), 2)
+        mean, raw = split_last(self._run(torch.cat([r, z, x], -1), self.dec), 2)
         return mean, F.softplus(raw).mul_(1 - _SIGMA_FLOOR).add_(_SIGMA_FLOOR)
 
+    def attention(self, xd: Tensor) -> Tensor:
+        """Compute-dtype rows -> their cross-attention outputs (zeros for an empty context)."""
+        if self.ctx.empty:
+            return xd.new_zeros(xd.shape[0], self.model.det_dim, dtype=torch.float32)
+        return self.attend(self.queries(xd))
+
     @torch.no_grad()
-    def __call__(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        if x.shape[0] != self.rows:
+    def __call__(self, x: Tensor, z: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``z``: one latent per row, overriding the rows' z given at construction."""
+        if z is None and x.shape[0] != self.rows:
             raise ValueError(f"expected {self.rows} rows, got {x.shape[0]}")
         if self.generic:
-            mean, sigma = self.model.decode(self.ctx, x[None], self.z[None])
+            zz = self.z if z is None else z
+            mean, sigma = self.model.decode(self.ctx, x[None], zz[None])
             return mean[0], sigma[0]
         xd = x.to(self.dtype)
-        if self.ctx.empty:
-            att = x.new_zeros(x.shape[0], self.model.det_dim)
-        else:
-            att = self.attend(self.queries(xd))
-        return self.head(att, xd)
+        return self.head(self.attention(xd), xd, z)

@@ -81,6 +81,7 @@ class FitReport:
     holdout_nll: float
     holdout_mse: float
     epochs: int
+    holdout_idx: torch.Tensor | None = None  # rows of the inputs held out (diagnostics by region)
 
 
 def gaussian_nll(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -149,6 +150,7 @@ class GaussianEnsemble(nn.Module):
         holdout_ratio: float = 0.1,
         generator: torch.Generator | None = None,
         max_grad_steps: int | None = None,
+        patience: int | None = None,
     ) -> FitReport:
         """Bootstrapped Gaussian-NLL training on all data so far.
 
@@ -167,7 +169,9 @@ class GaussianEnsemble(nn.Module):
         # one bootstrap resample per member, fixed for this fit call
         boot = torch.randint(n_tr, (self.members, n_tr), generator=generator)
         steps, last = 0, float("nan")
+        best_nll, best_state, stale, done_epochs = float("inf"), None, 0, 0
         for _ in range(epochs):
+            done_epochs += 1
             order = boot[:, torch.randperm(n_tr, generator=generator)]
             for start in range(0, n_tr, batch_size):
                 idx = order[:, start : start + batch_size]
@@ -183,10 +187,21 @@ class GaussianEnsemble(nn.Module):
                 steps += 1
                 if max_grad_steps is not None and steps >= max_grad_steps:
                     break
+            if patience is not None and n_hold:
+                nll = self.evaluate(inputs[hold], targets[hold])[0]
+                if nll < best_nll - 1e-4:
+                    best_nll, stale = nll, 0
+                    best_state = {k: v.detach().clone() for k, v in self.state_dict().items()}
+                else:
+                    stale += 1
+                if stale >= patience:
+                    break
             if max_grad_steps is not None and steps >= max_grad_steps:
                 break
+        if best_state is not None:
+            self.load_state_dict(best_state)  # early stopping keeps the best holdout weights
         hold_nll, hold_mse = self.evaluate(inputs[hold], targets[hold]) if n_hold else (float("nan"),) * 2
-        return FitReport(train_nll=last, holdout_nll=hold_nll, holdout_mse=hold_mse, epochs=epochs)
+        return FitReport(train_nll=last, holdout_nll=hold_nll, holdout_mse=hold_mse, epochs=done_epochs, holdout_idx=hold)
 
     @torch.no_grad()
     def evaluate(self, inputs: torch.Tensor, targets: torch.Tensor) -> tuple[float, float]:

@@ -1,34 +1,105 @@
-"""Cross-entropy method over action sequences, with truncated-normal sampling and warm start.
+"""Cross-entropy optimisers over action sequences: CEM and its sample-efficient iCEM variant.
 
-The optimiser knows nothing about models: it asks a ``score`` callable for one value per
-candidate (the CVaR of the augmented return) and keeps the best sequence it has seen,
-because the paper executes the first action of the most preferred sequence.
+The optimisers know nothing about models: they ask a ``score`` callable for one value
+per candidate (the CVaR of the augmented return) and return the sequence whose first
+action the controller executes.  ``cem.kind`` picks one of them:
+
+* ``cem``: truncated-normal CEM with a warm start (PETS; the paper's optimiser);
+* ``icem``: iCEM (Pinneri et al., CoRL 2020): temporally correlated ("coloured")
+  noise, a population that shrinks across iterations, elites kept across iterations
+  and shifted across control steps, the best sequence so far and the mean always
+  among the candidates.  It needs several times fewer samples for the same plans,
+  which is what makes multi-seed studies affordable on a few CPU cores.
+
+``cem.execute`` chooses what is executed: the single best sample (the paper: "the
+first element of the most preferred sequence") or the mean of the last elites
+(mbrl-lib's ``return_mean_elites``), which does not reward a lucky draw.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class CEMConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    population: int = Field(500, ge=2)
+    kind: Literal["cem", "icem"] = Field("cem", description="cem = truncated-normal CEM, icem = Pinneri et al. 2020")
+    population: int = Field(500, ge=2, le=1_000_000, description="candidates per iteration (iCEM: the first iteration's)")
     elites: int = Field(50, ge=1)
-    iterations: int = Field(5, ge=1)
+    iterations: int = Field(5, ge=1, le=100)
     smoothing: float = Field(0.1, ge=0.0, lt=1.0, description="weight of the previous mean/variance")
-    truncation: float = Field(2.0, gt=0.0, description="samples truncated at this many sigmas")
+    truncation: float = Field(2.0, gt=0.0, description="samples truncated at this many sigmas (cem)")
     init_var_scale: float = Field(1 / 16, gt=0.0, description="initial variance = scale * (high - low)^2")
     warm_start: bool = True
     clip_variance_to_bounds: bool = Field(
-        True, description="shrink the variance so truncated samples stay inside the action box"
+        True, description="shrink the variance so truncated samples stay inside the action box (cem)"
     )
+    execute: Literal["best", "elite_mean"] = Field(
+        "best", description="best = the best sample seen (the paper); elite_mean = mean of the last elites"
+    )
+    # ---- iCEM ----------------------------------------------------------------------
+    noise_beta: float = Field(2.0, ge=0.0, le=5.0, description="iCEM: coloured-noise exponent (0 = white)")
+    population_decay: float = Field(1.25, ge=1.0, description="iCEM: population divided by this each iteration")
+    keep_elites: float = Field(0.3, ge=0.0, le=1.0, description="iCEM: fraction of elites carried to the next iteration")
+    shift_elites: float = Field(0.2, ge=0.0, le=1.0, description="iCEM: fraction of elites shifted to the next control step")
+    add_mean: bool = Field(True, description="iCEM: the mean sequence is a candidate at the last iteration")
+
+    @model_validator(mode="after")
+    def _elites_fit(self) -> CEMConfig:
+        if self.elites > self.population:
+            raise ValueError(f"cem.elites ({self.elites}) must not exceed cem.population ({self.population})")
+        return self
+
+    def populations(self) -> list[int]:
+        """Candidates scored at each iteration (fresh samples plus carried ones).
+
+        iCEM divides the population by ``population_decay`` per iteration, never below
+        twice the elites, so selection stays meaningful.
+        """
+        if self.kind == "cem":
+            return [self.population] * self.iterations
+        return [max(2 * self.elites, int(self.population / self.population_decay**i)) for i in range(self.iterations)]
+
+
+def colored_noise(
+    n: int, horizon: int, act_dim: int, beta: float, generator: torch.Generator, device: torch.device | None = None
+) -> torch.Tensor:
+    """Unit-variance Gaussian noise with power spectrum ~ 1/f^beta along the horizon: ``(n, horizon, act_dim)``.
+
+    The construction of ``colorednoise.powerlaw_psd_gaussian`` in torch: white complex
+    Gaussians scaled by ``f^(-beta/2)`` (frequencies below 1/horizon clipped), one
+    inverse rFFT over the time axis, normalised by the theoretical standard deviation.
+    """
+    if beta == 0.0 or horizon == 1:
+        return torch.randn(n, horizon, act_dim, generator=generator, device=device)
+    f = torch.fft.rfftfreq(horizon, device=device)
+    f = f.clamp_min(1.0 / horizon)
+    scale = f ** (-beta / 2.0)
+    w = scale[1:].clone()
+    if horizon % 2 == 0:
+        w[-1] /= 2.0
+    sigma = 2.0 * torch.sqrt((w**2).sum()) / horizon
+    shape = (n, act_dim, f.numel())
+    real = torch.randn(shape, generator=generator, device=device) * scale
+    imag = torch.randn(shape, generator=generator, device=device) * scale
+    if horizon % 2 == 0:
+        imag[..., -1] = 0.0
+        real[..., -1] *= math.sqrt(2.0)
+    imag[..., 0] = 0.0
+    real[..., 0] *= math.sqrt(2.0)
+    x = torch.fft.irfft(torch.complex(real, imag), n=horizon, dim=-1) / sigma
+    return x.transpose(1, 2).contiguous()
 
 
 class CEM:
+    """Both optimisers behind one interface (``optimize``, ``reset``, ``state_dict``)."""
+
     def __init__(
         self,
         cfg: CEMConfig,
@@ -37,16 +108,16 @@ class CEM:
         horizon: int,
         generator: torch.Generator,
     ) -> None:
-        if cfg.elites > cfg.population:
-            raise ValueError("cem.elites must not exceed cem.population")
         self.cfg, self.horizon, self.generator = cfg, horizon, generator
         self.low, self.high = low.float(), high.float()
         self.init_var = cfg.init_var_scale * (self.high - self.low) ** 2
         self._warm: torch.Tensor | None = None
+        self._shifted: torch.Tensor | None = None  # iCEM: elites handed to the next control step
 
     def reset(self) -> None:
         """New episode: forget the warm start."""
         self._warm = None
+        self._shifted = None
 
     def _initial_mean(self) -> torch.Tensor:
         centre = ((self.low + self.high) / 2).expand(self.horizon, -1).clone()
@@ -55,11 +126,17 @@ class CEM:
         return centre
 
     def optimize(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-        """Return the best ``(horizon, act_dim)`` sequence found."""
+        """Return the ``(horizon, act_dim)`` sequence to execute the first action of."""
+        if self.cfg.kind == "icem":
+            return self._optimize_icem(score)
+        return self._optimize_cem(score)
+
+    def _optimize_cem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
         mean = self._initial_mean()
         var = self.init_var.expand_as(mean).clone()
         best_seq, best_val = mean, -float("inf")
+        elites = mean[None]
         a = cfg.truncation
         for _ in range(cfg.iterations):
             if cfg.clip_variance_to_bounds:
@@ -75,12 +152,54 @@ class CEM:
             elites = samples[top_idx]
             mean = cfg.smoothing * mean + (1 - cfg.smoothing) * elites.mean(0)
             var = cfg.smoothing * var + (1 - cfg.smoothing) * elites.var(0, unbiased=False)
-        self._warm = best_seq
-        self.last_value = best_val
-        return best_seq
+        chosen = best_seq if cfg.execute == "best" else elites.mean(0)
+        self._warm = chosen
+        return chosen
+
+    def _optimize_icem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        mean = self._initial_mean()
+        var = self.init_var.expand_as(mean).clone()
+        best_seq, best_val = mean, -float("inf")
+        carried: torch.Tensor | None = None
+        elites = mean[None]
+        pops = cfg.populations()
+        n_keep = int(round(cfg.keep_elites * cfg.elites))
+        for i, pop in enumerate(pops):
+            extra = []
+            if i == 0 and self._shifted is not None and cfg.warm_start:
+                extra.append(self._shifted)
+            if carried is not None and n_keep:
+                extra.append(carried[:n_keep])
+            if i > 0:
+                extra.append(best_seq[None])  # the best so far is always a candidate
+            if i == len(pops) - 1 and cfg.add_mean:
+                extra.append(mean[None])
+            fixed = torch.cat(extra) if extra else mean.new_zeros(0, *mean.shape)
+            fresh = max(cfg.elites, pop - fixed.shape[0])
+            noise = colored_noise(fresh, self.horizon, mean.shape[-1], cfg.noise_beta, self.generator, mean.device)
+            samples = torch.cat([mean + var.sqrt() * noise, fixed]).clamp(self.low, self.high)
+            values = score(samples)
+            top_val, top_idx = torch.topk(values, cfg.elites)
+            if float(top_val[0]) > best_val:
+                best_val, best_seq = float(top_val[0]), samples[top_idx[0]].clone()
+            elites = samples[top_idx]
+            carried = elites
+            mean = cfg.smoothing * mean + (1 - cfg.smoothing) * elites.mean(0)
+            var = cfg.smoothing * var + (1 - cfg.smoothing) * elites.var(0, unbiased=False)
+        n_shift = int(round(cfg.shift_elites * cfg.elites))
+        if n_shift:
+            # shifted one step; the new last action is drawn around the centre of the box
+            tail = ((self.low + self.high) / 2).expand(n_shift, 1, -1)
+            tail = tail + self.init_var.sqrt() * torch.randn(tail.shape, generator=self.generator, device=tail.device)
+            self._shifted = torch.cat([elites[:n_shift, 1:], tail.clamp(self.low, self.high)], 1)
+        chosen = best_seq if cfg.execute == "best" else elites.mean(0)
+        self._warm = chosen
+        return chosen
 
     def state_dict(self) -> dict:
-        return {"warm": self._warm}
+        return {"warm": self._warm, "shifted": self._shifted}
 
     def load_state_dict(self, state: dict) -> None:
         self._warm = state["warm"]
+        self._shifted = state.get("shifted")

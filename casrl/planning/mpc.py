@@ -10,10 +10,11 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import sys
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from casrl.envs.task import TaskSpec
 from casrl.planning.cem import CEM, CEMConfig
@@ -21,12 +22,40 @@ from casrl.planning.objective import augmented_return, cvar, default_lambda
 from casrl.planning.rollout import ParticleLayout, StepFn, sample_trajectories
 
 
+@dataclass(frozen=True)
+class Constraints:
+    """Which state constraints one planning call applies (each also needs its config switch on)."""
+
+    learned: bool = True
+    prior: bool = True
+
+
+NO_STATE_CONSTRAINTS = Constraints(False, False)
+LEARNED_ONLY = Constraints(True, False)
+
+Propagation = Literal["sampled", "member_mean", "ensemble_mean"]
+
+
 class PlannerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    horizon: int = Field(20, ge=1)
-    particles: int = Field(20, ge=1)
-    propagation: Literal["ts_inf", "ts_1"] = "ts_inf"
+    horizon: int = Field(20, ge=1, le=1000)
+    particles: int = Field(20, ge=1, le=10_000)
+    propagation: Literal["ts_inf", "ts_1"] = Field(
+        "ts_inf", description="particle-to-member assignment: fixed over the horizon (ts_inf) or redrawn each step (ts_1)"
+    )
+    learned_propagation: Propagation = Field(
+        "sampled",
+        description="learned rollout: sampled = mean + sigma * eps per particle (PETS, the paper); "
+        "member_mean = each member's mean, no aleatoric noise; ensemble_mean = the members' average",
+    )
+    prior_propagation: Propagation = Field("sampled", description="prior (h-only) rollout, same choices")
+    first_step_once: bool = Field(
+        True, description="run the first horizon step's networks once per candidate (all its rows share state and action)"
+    )
+    common_random_numbers: bool = Field(
+        False, description="every candidate sees the same noise and latent draws per particle (fair comparisons)"
+    )
     cvar_alpha: float = Field(0.2, gt=0.0, le=1.0, description="1.0 = risk-neutral mean over particles")
     lam: float | None = Field(None, ge=0.0, description="penalty weight; None = 2 * max|r| * horizon")
     delta: float = Field(0.0, ge=0.0, lt=1.0, description="allowed Pr(unsafe) per step")
@@ -38,7 +67,24 @@ class PlannerConfig(BaseModel):
         "auto",
         description="network passes' precision; auto = bfloat16 for large batches on CPUs with AMX or on CUDA, else float32",
     )
-    context_size: int = Field(200, ge=0, description="most recent transitions of the episode used as context")
+    context_size: int = Field(200, ge=0, le=100_000, description="most recent transitions of the episode used as context")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PlannerConfig:
+        if self.propagation == "ts_1" and "ensemble_mean" in (self.learned_propagation, self.prior_propagation):
+            raise ValueError("planner.propagation=ts_1 reassigns members per step; ensemble_mean has none to reassign")
+        return self
+
+    def distinct_per(self, mode: str, particles_per_member: int, latent: bool = False) -> int:
+        """Distinct rows per member and candidate for a rollout propagated by ``mode``.
+
+        Rows are duplicates when nothing random separates particles of one member: no
+        aleatoric noise (not ``sampled``), a fixed member (TS-inf), and no per-particle
+        latent (CASRL's z makes every learned particle its own trajectory).
+        """
+        if mode == "sampled" or self.propagation == "ts_1" or latent:
+            return particles_per_member
+        return 1
 
 
 def _cpu_has_amx() -> bool:
@@ -100,12 +146,15 @@ class MPCPlanner:
         generator: torch.Generator,
         members: int,
         device: torch.device,
+        learned_per: int | None = None,
+        prior_per: int | None = None,
     ) -> None:
+        """``learned_per``/``prior_per``: distinct rows per member and candidate (None = every particle)."""
         self.task, self.cfg, self.generator, self.device = task, cfg, generator, device
         self.low = task.action_low.to(device)
         self.high = task.action_high.to(device)
         self.cem = CEM(cem_cfg, self.low, self.high, cfg.horizon, generator)
-        self.layout = ParticleLayout(cem_cfg.population, cfg.particles, members)
+        self.layout = ParticleLayout(cem_cfg.population, cfg.particles, members, learned_per, prior_per)
         self.lam = cfg.lam if cfg.lam is not None else default_lambda(
             task.max_abs_reward + cfg.action_cost * float(((self.high - self.low) ** 2).sum()), cfg.horizon
         )
@@ -122,34 +171,58 @@ class MPCPlanner:
     def reset(self) -> None:
         self.cem.reset()
 
-    def score(self, obs: torch.Tensor, step: StepFn, samples: torch.Tensor, with_prior: bool) -> torch.Tensor:
-        """CVaR_alpha of the augmented return for each candidate ``(pop, H, A)``."""
+    def score(
+        self,
+        obs: torch.Tensor,
+        step: StepFn,
+        samples: torch.Tensor,
+        with_prior: bool,
+        constraints: Constraints | None = None,
+    ) -> torch.Tensor:
+        """CVaR_alpha of the augmented return for each candidate ``(pop, H, A)``.
+
+        ``constraints`` switches state constraints off for this call only (e.g. the
+        unconstrained MPC of T_pre); None = the configuration's.  The configuration
+        itself is never mutated.
+        """
         cfg = self.cfg
+        learned_on, prior_on = cfg.learned_constraint, cfg.prior_constraint
+        if constraints is not None:
+            learned_on, prior_on = learned_on and constraints.learned, prior_on and constraints.prior
         inside = (samples >= self.low) & (samples <= self.high)
         actions = torch.maximum(torch.minimum(samples, self.high), self.low)
+        layout = self.layout.with_pop(samples.shape[0])
         roll = sample_trajectories(
-            obs, actions, self.task, step, self.layout, with_prior,
+            obs, actions, self.task, step, layout, with_prior,
             shuffle_each_step=cfg.propagation == "ts_1", generator=self.generator,
         )
-        rewards = roll.rewards - cfg.action_cost * (actions**2).sum(-1).unsqueeze(1)
+        # distinct rows stand for every particle they duplicate: fractions and CVaR are over P
+        rewards = layout.expand_particles(roll.rewards, roll.learned_per)
+        rewards = rewards - cfg.action_cost * (actions**2).sum(-1).unsqueeze(1)
+        unsafe = layout.expand_particles(roll.unsafe, roll.learned_per) if learned_on else None
+        prior_unsafe = None
+        if with_prior and prior_on and roll.prior_unsafe is not None:
+            prior_unsafe = layout.expand_particles(roll.prior_unsafe, roll.prior_per)
         values = augmented_return(
             rewards,
             self.lam,
             cfg.delta,
-            unsafe_learned=roll.unsafe if cfg.learned_constraint else None,
-            unsafe_prior=roll.prior_unsafe if (with_prior and cfg.prior_constraint) else None,
+            unsafe_learned=unsafe,
+            unsafe_prior=prior_unsafe,
             action_oob=~inside.all(-1) if cfg.action_constraint else None,
         )
         return cvar(values, cfg.cvar_alpha)
 
     @torch.no_grad()
-    def plan(self, obs: torch.Tensor, step: StepFn, with_prior: bool) -> torch.Tensor:
-        """First action of the best sequence for the current state."""
+    def plan(
+        self, obs: torch.Tensor, step: StepFn, with_prior: bool, constraints: Constraints | None = None
+    ) -> torch.Tensor:
+        """First action of the chosen sequence for the current state."""
         obs = obs.to(self.device, torch.float32)
         # steps that cast their weights once themselves skip autocast (a cast per op per call)
         own = getattr(step, "handles_dtype", False)
         with contextlib.nullcontext() if own else self.autocast():
-            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior))
+            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints))
         return seq[0].clamp(self.low, self.high)
 
     def state_dict(self) -> dict:

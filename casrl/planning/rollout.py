@@ -48,8 +48,16 @@ class JointStep:
 
     handles_dtype = True
 
-    def __init__(self, fn: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]) -> None:
+    def __init__(
+        self,
+        fn: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor],
+        first: Callable[[torch.Tensor, torch.Tensor, ParticleLayout, bool], torch.Tensor] | None = None,
+    ) -> None:
         self.fn = fn
+        #: optional first step ``first(obs0, act0, layout, with_prior) -> (E, R, D)``: at t = 0 every row
+        #: of a candidate starts from the same state with the same action, so the networks' inputs
+        #: are one row per candidate; a step that knows it runs them once per candidate (and member)
+        self.first = first
 
     def __call__(
         self, learned: torch.Tensor, prior: torch.Tensor | None, act: torch.Tensor
@@ -63,39 +71,79 @@ class JointStep:
 
 @dataclass
 class Rollout:
-    rewards: torch.Tensor  # (pop, P, H)
-    unsafe: torch.Tensor  # (pop, P, H) bool, learned-model states
-    prior_unsafe: torch.Tensor | None  # (pop, P, H) bool, prior-only states
-    final: torch.Tensor  # (pop, P, D) learned states at the horizon (tests, diagnostics)
+    """Per-candidate results over the rollout's *distinct* rows.
+
+    ``rewards``/``unsafe`` are ``(pop, E * learned_per, H)`` and ``prior_unsafe``
+    ``(pop, E * prior_per, H)``; :meth:`ParticleLayout.expand_particles` turns them into
+    the ``P`` particles they stand for.
+    """
+
+    rewards: torch.Tensor
+    unsafe: torch.Tensor
+    prior_unsafe: torch.Tensor | None
+    final: torch.Tensor  # (pop, E * learned_per, D) learned states at the horizon (tests, diagnostics)
+    learned_per: int = 0
+    prior_per: int = 0
 
 
 class ParticleLayout:
-    """Maps between the ensemble layout ``(E, M, ...)`` and the candidate layout ``(pop, P, ...)``."""
+    """Maps between the ensemble layout ``(E, M, ...)`` and the candidate layout ``(pop, P, ...)``.
 
-    def __init__(self, pop: int, particles: int, members: int) -> None:
+    ``P`` particles per candidate are split evenly over ``E`` members (``per = P / E``
+    each).  A rollout whose rows are deterministic given their member (no aleatoric
+    noise, no per-particle latent, TS-inf) has only ``E`` distinct trajectories per
+    candidate: it runs with ``learned_per`` / ``prior_per`` = 1 row per member, and the
+    planner counts each distinct row ``per`` times (fractions and CVaR over the ``P``
+    particles are then exactly those of the duplicated rollout).  ``rows`` (``M``) is
+    the learned block's rows per member, ``prior_rows`` the prior block's.
+    """
+
+    def __init__(
+        self, pop: int, particles: int, members: int, learned_per: int | None = None, prior_per: int | None = None
+    ) -> None:
         if particles % members:
             raise ValueError(f"particles ({particles}) must be a multiple of the ensemble size ({members})")
         self.pop, self.particles, self.members = pop, particles, members
         self.per = particles // members
-        self.rows = pop * self.per  # M
+        self.learned_per = learned_per or self.per
+        self.prior_per = prior_per or self.per
+        for k in (self.learned_per, self.prior_per):
+            if self.per % k:
+                raise ValueError(f"distinct rows per member ({k}) must divide particles per member ({self.per})")
+        self.rows = pop * self.learned_per  # M
+        self.prior_rows = pop * self.prior_per
 
-    def to_candidates(self, x: torch.Tensor) -> torch.Tensor:
-        """``(E, M, *rest)`` -> ``(pop, P, *rest)``; particle p = e * per + j."""
+    def with_pop(self, pop: int) -> ParticleLayout:
+        """The same particle structure for another number of candidates (iCEM's populations)."""
+        if pop == self.pop:
+            return self
+        return ParticleLayout(pop, self.particles, self.members, self.learned_per, self.prior_per)
+
+    def to_candidates(self, x: torch.Tensor, per: int | None = None) -> torch.Tensor:
+        """``(E, pop * per, *rest)`` -> ``(pop, E * per, *rest)``; particle p = e * per + j."""
+        per = per or self.per
         rest = x.shape[2:]
-        x = x.reshape(self.members, self.pop, self.per, *rest).transpose(0, 1)
-        return x.reshape(self.pop, self.particles, *rest)
+        x = x.reshape(self.members, self.pop, per, *rest).transpose(0, 1)
+        return x.reshape(self.pop, self.members * per, *rest)
 
-    def to_members(self, x: torch.Tensor) -> torch.Tensor:
+    def to_members(self, x: torch.Tensor, per: int | None = None) -> torch.Tensor:
         """Inverse of :meth:`to_candidates`."""
+        per = per or self.per
         rest = x.shape[2:]
-        x = x.reshape(self.pop, self.members, self.per, *rest).transpose(0, 1)
-        return x.reshape(self.members, self.rows, *rest)
+        x = x.reshape(self.pop, self.members, per, *rest).transpose(0, 1)
+        return x.reshape(self.members, self.pop * per, *rest)
 
-    def broadcast_candidates(self, per_candidate: torch.Tensor) -> torch.Tensor:
-        """``(pop, *rest)`` -> ``(E, M, *rest)``: every particle of a candidate gets its value."""
+    def broadcast_candidates(self, per_candidate: torch.Tensor, per: int | None = None) -> torch.Tensor:
+        """``(pop, *rest)`` -> ``(E, pop * per, *rest)``: every particle of a candidate gets its value."""
+        per = per or self.per
         rest = per_candidate.shape[1:]
-        x = per_candidate[None, :, None].expand(self.members, self.pop, self.per, *rest)
-        return x.reshape(self.members, self.rows, *rest)
+        x = per_candidate[None, :, None].expand(self.members, self.pop, per, *rest)
+        return x.reshape(self.members, self.pop * per, *rest)
+
+    def expand_particles(self, x: torch.Tensor, distinct_per: int) -> torch.Tensor:
+        """``(pop, E * distinct_per, ...)`` distinct rows -> ``(pop, P, ...)``, each row repeated in place."""
+        rep = self.per // distinct_per
+        return x if rep == 1 else x.repeat_interleave(rep, dim=1)
 
 
 def sample_trajectories(
@@ -108,14 +156,18 @@ def sample_trajectories(
     shuffle_each_step: bool = False,
     generator: torch.Generator | None = None,
 ) -> Rollout:
-    """Roll every candidate's ``P`` particles ``H`` steps through ``step``.
+    """Roll every candidate's particles ``H`` steps through ``step``.
 
     ``shuffle_each_step`` re-assigns particles to ensemble members at every step (PETS'
     TS-1); without it each particle keeps its member for the whole horizon (TS-inf), which
     is also what holds CASRL's per-particle latent z fixed along a trajectory.
     """
+    layout = layout.with_pop(actions.shape[0])
     if isinstance(step, JointStep):
         return _sample_joint(obs0, actions, task, step, layout, with_prior, shuffle_each_step, generator)
+    if with_prior and layout.prior_per != layout.learned_per:
+        raise ValueError("a plain StepFn rolls learned and prior rows in equal blocks")
+    per = layout.learned_per
     pop, horizon, _ = actions.shape
     E, M = layout.members, layout.rows
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
@@ -123,13 +175,14 @@ def sample_trajectories(
     rewards = torch.empty(horizon, E, M, device=actions.device)
     unsafe = torch.empty(horizon, E, M, dtype=torch.bool, device=actions.device)
     prior_unsafe = torch.empty(horizon, E, M, dtype=torch.bool, device=actions.device) if with_prior else None
+    n_part = E * per
     for t in range(horizon):
-        act = layout.broadcast_candidates(actions[:, t])
+        act = layout.broadcast_candidates(actions[:, t], per)
         if shuffle_each_step:
-            perm = torch.randperm(layout.particles, generator=generator, device=actions.device)
-            state = layout.to_members(layout.to_candidates(state)[:, perm])
+            perm = torch.randperm(n_part, generator=generator, device=actions.device)
+            state = layout.to_members(layout.to_candidates(state, per)[:, perm], per)
             if prior is not None:
-                prior = layout.to_members(layout.to_candidates(prior)[:, perm])
+                prior = layout.to_members(layout.to_candidates(prior, per)[:, perm], per)
         nxt, prior_nxt = step(state, prior, act)
         rewards[t] = task.reward(state, act, nxt)
         unsafe[t] = task.unsafe(nxt)
@@ -137,14 +190,16 @@ def sample_trajectories(
             prior_unsafe[t] = task.unsafe(prior_nxt)
         state, prior = nxt, prior_nxt
 
-    def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, P, H)
-        return layout.to_candidates(x.permute(1, 2, 0))
+    def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, E * per, H)
+        return layout.to_candidates(x.permute(1, 2, 0), per)
 
     return Rollout(
         rewards=cand(rewards),
         unsafe=cand(unsafe),
         prior_unsafe=cand(prior_unsafe) if prior_unsafe is not None else None,
-        final=layout.to_candidates(state),
+        final=layout.to_candidates(state, per),
+        learned_per=per,
+        prior_per=per,
     )
 
 
@@ -158,41 +213,46 @@ def _sample_joint(
     shuffle_each_step: bool,
     generator: torch.Generator | None,
 ) -> Rollout:
-    """:func:`sample_trajectories` for a :class:`JointStep`: same draws, same order, same results."""
+    """:func:`sample_trajectories` for a :class:`JointStep`: learned rows, then prior rows, in one tensor."""
     pop, horizon, A = actions.shape
     E, M = layout.members, layout.rows
-    halves = 2 if with_prior else 1
-    R = halves * M
+    lp, pp = layout.learned_per, layout.prior_per
+    R = M + (layout.prior_rows if with_prior else 0)
     # every step's action for every row, learned rows then prior rows: one copy per rollout
-    acts = (
-        actions.transpose(0, 1)[:, None, None, :, None, :]
-        .expand(horizon, E, halves, pop, layout.per, A)
-        .reshape(horizon, E, R, A)
-    )
+    at = actions.transpose(0, 1)[:, None, :, None, :]  # (H, 1, pop, 1, A)
+    blocks = [at.expand(horizon, E, pop, lp, A).reshape(horizon, E, M, A)]
+    if with_prior:
+        blocks.append(at.expand(horizon, E, pop, pp, A).reshape(horizon, E, layout.prior_rows, A))
+    acts = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 2)
     state = obs0.to(actions.dtype).expand(E, R, -1).contiguous()
     rewards = torch.empty(horizon, E, M, device=actions.device)
     unsafe = torch.empty(horizon, E, R, dtype=torch.bool, device=actions.device)
 
-    def shuffle(x: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
-        return layout.to_members(layout.to_candidates(x)[:, perm])
+    def shuffle(x: torch.Tensor, perm: torch.Tensor, per: int) -> torch.Tensor:
+        return layout.to_members(layout.to_candidates(x, per)[:, perm], per)
 
     for t in range(horizon):
         act = acts[t]
         if shuffle_each_step:
             perm = torch.randperm(layout.particles, generator=generator, device=actions.device)
-            parts = [shuffle(state[:, :M], perm)] + ([shuffle(state[:, M:], perm)] if with_prior else [])
+            parts = [shuffle(state[:, :M], perm, lp)] + ([shuffle(state[:, M:], perm, pp)] if with_prior else [])
             state = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
-        nxt = step.fn(state, act, M)
+        if t == 0 and step.first is not None:
+            nxt = step.first(obs0, actions[:, 0], layout, with_prior)
+        else:
+            nxt = step.fn(state, act, M)
         rewards[t] = task.reward(state[:, :M], act[:, :M], nxt[:, :M])
         unsafe[t] = task.unsafe(nxt)
         state = nxt
 
-    def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, P, H)
-        return layout.to_candidates(x.permute(1, 2, 0))
+    def cand(x: torch.Tensor, per: int) -> torch.Tensor:  # (H, E, pop * per) -> (pop, E * per, H)
+        return layout.to_candidates(x.permute(1, 2, 0), per)
 
     return Rollout(
-        rewards=cand(rewards),
-        unsafe=cand(unsafe[:, :, :M]),
-        prior_unsafe=cand(unsafe[:, :, M:]) if with_prior else None,
-        final=layout.to_candidates(state[:, :M]),
+        rewards=cand(rewards, lp),
+        unsafe=cand(unsafe[:, :, :M], lp),
+        prior_unsafe=cand(unsafe[:, :, M:], pp) if with_prior else None,
+        final=layout.to_candidates(state[:, :M], lp),
+        learned_per=lp,
+        prior_per=pp,
     )
