@@ -13,8 +13,9 @@ its 95 % interval (equivalently, Welch's p against ``alpha``):
   end is above ``-margin · |mean(b)|``, *contradicts* when its upper end is below it;
 * ``report``: shown for context, no verdict.
 
-A claim is **reproduced** when every check it could run supports it, **not
-reproduced** when any check contradicts it, and otherwise **inconclusive at this n**.
+A claim is **reproduced** when every check supports it, **not reproduced** when any
+check contradicts it, **partly not run** when a method it needs is not in the
+experiment (and nothing contradicts it), and otherwise **inconclusive at this n**.
 The definitions are data (:data:`PAPER_CLAIMS`), so the table states exactly what was
 tested; margins are stated in the table too.
 """
@@ -149,11 +150,15 @@ def check_verdict(expect: Expect, test: dict[str, Any], margin: float) -> str:
 
 
 def claim_verdict(verdicts: list[str]) -> str:
-    judged = [v for v in verdicts if v not in ("", "not run")]
+    """reproduced / not reproduced / inconclusive at this n; "not run" (partly) when methods are missing."""
+    checks = [v for v in verdicts if v != ""]
+    judged = [v for v in checks if v != "not run"]
     if not judged:
         return "not run"
     if "contradicts" in judged:
         return "not reproduced"
+    if len(judged) < len(checks):
+        return f"partly not run ({len(checks) - len(judged)} of {len(checks)} checks)"
     if all(v == "supports" for v in judged):
         return "reproduced"
     return "inconclusive at this n"

@@ -1,0 +1,185 @@
+"""Welch's test against hand-worked numbers and scipy; the claim verdicts; the claims of a
+known experiment in the store, over HTTP (/summary comparisons, /claims, /claims.md)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service import claims
+from service.aggregate import t_cdf_central
+from service.app import create_app
+from service.metric_cache import MetricCache
+from service.settings import Settings
+from service.significance import betainc, t_quantile_two_sided, t_two_sided_p, welch
+from service.spec import ExperimentSpec
+from service.store import jobs as t
+from service.store.db import Database
+from service.store.records import write_records
+
+A, B = [1.0, 2.0, 3.0, 4.0, 5.5], [2.0, 4.0, 6.5, 9.0]
+
+
+# ----------------------------------------------------------------------------- Welch by hand
+def test_welch_matches_the_hand_computation() -> None:
+    # means 3.1 and 5.375; sample variances 12.2/4 = 3.05 and 27.6875/3
+    qa, qb = 3.05 / 5, 27.6875 / 3 / 4
+    se = math.sqrt(qa + qb)
+    df = (qa + qb) ** 2 / (qa**2 / 4 + qb**2 / 3)
+    w = welch(A, B)
+    assert (w.n_a, w.n_b, w.mean_a, w.mean_b) == (5, 4, 3.1, 5.375)
+    assert w.difference == pytest.approx(-2.275, abs=1e-12)
+    assert w.t == pytest.approx(-2.275 / se, rel=1e-12) == pytest.approx(-1.331961, abs=1e-6)
+    assert w.df == pytest.approx(df, rel=1e-12) == pytest.approx(4.557072, abs=1e-6)
+    assert w.p == pytest.approx(0.245594, abs=1e-6)
+    half = t_quantile_two_sided(df) * se
+    assert (w.ci_low, w.ci_high) == (pytest.approx(-2.275 - half), pytest.approx(-2.275 + half))
+    assert w.ci_low == pytest.approx(-6.797088, abs=1e-6) and w.ci_high == pytest.approx(2.247088, abs=1e-6)
+
+
+def test_welch_agrees_with_scipy() -> None:
+    from scipy import special, stats
+
+    r = stats.ttest_ind(A, B, equal_var=False)
+    w = welch(A, B)
+    assert w.p == pytest.approx(r.pvalue, rel=1e-10) and w.df == pytest.approx(r.df, rel=1e-12)
+    ci = r.confidence_interval(0.95)
+    assert (w.ci_low, w.ci_high) == (pytest.approx(ci.low, rel=1e-9), pytest.approx(ci.high, rel=1e-9))
+    for df in (0.7, 1.0, 2.5, 4.557, 9.0, 33.3, 250.0):
+        for x in (0.0, 0.3, 1.0, 2.2, 5.0, 40.0):
+            assert t_two_sided_p(x, df) == pytest.approx(2 * stats.t.sf(x, df), rel=1e-9, abs=1e-15)
+        assert t_quantile_two_sided(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-10)
+    for a, b, x in ((0.5, 0.5, 0.2), (2.0, 0.5, 0.9), (15.0, 0.5, 0.99), (0.3, 7.0, 0.01)):
+        assert betainc(a, b, x) == pytest.approx(special.betainc(a, b, x), rel=1e-10)
+
+
+def test_t_tail_at_integer_df_matches_the_exact_closed_form() -> None:
+    """A second, independent formula (service.aggregate's finite series) at integer df."""
+    for df in (1, 2, 3, 4, 7, 12, 30):
+        for x in (0.1, 1.0, 2.5, 6.0):
+            assert t_two_sided_p(x, df) == pytest.approx(1.0 - t_cdf_central(x, df), rel=1e-10, abs=1e-14)
+
+
+def test_welch_edge_cases() -> None:
+    assert welch([1.0], [2.0, 3.0]).p is None  # one seed: no test
+    assert welch([1.0, None, float("nan"), 2.0], [3.0, 4.0]).n_a == 2
+    same = welch([0.0, 0.0], [0.0, 0.0])
+    assert (same.difference, same.p) == (0.0, None)
+    apart = welch([0.0, 0.0, 0.0], [0.5, 0.5])
+    assert (apart.difference, apart.p, apart.ci_low, apart.ci_high) == (-0.5, 0.0, -0.5, -0.5)
+
+
+# ----------------------------------------------------------------------------- verdicts
+def _test(diff: float, low: float, high: float, p: float, mean_b: float = 1.0) -> dict[str, Any]:
+    return {"difference": diff, "ci_low": low, "ci_high": high, "p": p, "mean_b": mean_b}
+
+
+def test_check_verdicts() -> None:
+    v = claims.check_verdict
+    assert v("less", _test(-1, -2, -0.1, 0.01), 0) == "supports"
+    assert v("less", _test(1, 0.1, 2, 0.01), 0) == "contradicts"
+    assert v("less", _test(-1, -2, 0.5, 0.2), 0) == "inconclusive"
+    assert v("greater", _test(1, 0.1, 2, 0.01), 0) == "supports"
+    assert v("similar", _test(0.01, -0.2, 0.2, 0.9, mean_b=1.0), 0.25) == "supports"
+    assert v("similar", _test(0.01, -0.3, 0.2, 0.9, mean_b=1.0), 0.25) == "inconclusive"
+    assert v("similar", _test(1.0, 0.5, 1.5, 0.001, mean_b=1.0), 0.25) == "contradicts"
+    assert v("not_much_less", _test(-0.05, -0.09, 0.3, 0.6, mean_b=-10.0), 0.1) == "supports"  # margin 1.0
+    assert v("not_much_less", _test(-5, -8, -2, 0.001, mean_b=-10.0), 0.1) == "contradicts"
+    assert v("report", _test(-5, -8, -2, 0.001), 0) == ""
+    assert claims.claim_verdict(["supports", "supports", ""]) == "reproduced"
+    assert claims.claim_verdict(["supports", "contradicts"]) == "not reproduced"
+    assert claims.claim_verdict(["supports", "inconclusive"]) == "inconclusive at this n"
+    assert claims.claim_verdict(["supports", "not run"]).startswith("partly not run")
+    assert claims.claim_verdict(["not run", ""]) == "not run"
+
+
+# ----------------------------------------------------------------------------- a known experiment
+VIOL = {"casrl": [0.10, 0.12, 0.08], "pets": [0.50, 0.45, 0.55], "casrl-no-prior": [0.30, 0.35, 0.25]}
+RET = {"casrl": [11.0, 11.1, 10.9], "pets": [10.0, 12.0, 11.0], "casrl-no-prior": [11.0, 10.95, 11.05]}
+SPEC = {
+    "name": "claims", "env": "cartpole", "methods": list(VIOL), "seeds": 3, "episodes": 2,
+    "grid": {"size": {"l": 3, "p_m": 3, "c_m": 1}}, "overrides": {"env.episode_steps": 10},
+}
+
+
+def _corner_viol(seed: int, i: int, j: int) -> float:
+    """Eval violation rate: 0.4 + seed/100 at the four corners, 0.0 in the centre, 0.2 elsewhere."""
+    if i in (0, 2) and j in (0, 2):
+        return 0.4 + seed / 100
+    return 0.0 if (i, j) == (1, 1) else 0.2
+
+
+def build(database: Database, settings: Settings) -> str:
+    spec = ExperimentSpec.model_validate(SPEC)
+    with database.write() as s:
+        exp_id = t.create_experiment(s, spec, settings).experiment.id
+    with database.write() as s:
+        for method, viol in VIOL.items():
+            for seed in range(3):
+                jid = t.job_id_for(exp_id, "cartpole", method, seed)
+                recs = [{"phase": "adapt", "episode": e, "cell": None, "params": {},
+                         "metrics": {"return": RET[method][seed], "violation_rate": viol[seed] * (2 if e == 0 else 1)}}
+                        for e in range(2)]
+                recs += [{"phase": "eval", "episode": 3 * i + j, "cell": f"{i}-{j}-0", "params": {},
+                          "metrics": {"return": 1.0, "violation_rate": _corner_viol(seed, i, j)}}
+                         for i in range(3) for j in range(3)]
+                write_records(s, exp_id, jid, recs)
+    return exp_id
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def test_claims_of_a_known_experiment(client: TestClient, database: Database, settings: Settings) -> None:
+    exp_id = build(database, settings)
+    s = client.get(f"/experiments/{exp_id}/summary", params={"versus": "pets"})
+    assert s.status_code == 200, s.text
+    row = next(c for c in s.json()["comparisons"] if (c["a"], c["metric"]) == ("casrl", "violation_rate"))
+    # per seed: mean of (2v, v) = 1.5 v; Welch on 1.5 * VIOL
+    expect = welch([1.5 * v for v in VIOL["casrl"]], [1.5 * v for v in VIOL["pets"]])
+    assert row["b"] == "pets" and row["difference"] == pytest.approx(1.5 * (0.1 - 0.5))
+    assert (row["p"], row["ci_low"], row["n_a"]) == (pytest.approx(expect.p), pytest.approx(expect.ci_low), 3)
+    assert {c["b"] for c in s.json()["comparisons"]} == {"pets"}
+    assert client.get(f"/experiments/{exp_id}/summary", params={"versus": "maml"}).status_code == 422
+
+    r = client.get(f"/experiments/{exp_id}/claims")
+    assert r.status_code == 200, r.text
+    by_id = {c["claim"]: c for c in r.json()["claims"]}
+    c1 = {(ch["b"], ch["metric"]): ch for ch in by_id["C1"]["checks"]}
+    assert c1[("pets", "violation_rate")]["verdict"] == "supports"
+    assert c1[("maml", "violation_rate")]["verdict"] == "not run"
+    assert by_id["C1"]["verdict"] == "partly not run (2 of 3 checks)"
+    c2 = {ch["metric"]: ch for ch in by_id["C2"]["checks"]}
+    assert c2["early_violation_rate"]["verdict"] == "supports"  # 2*0.1 vs 2*0.3
+    # early excess = 2v - 1.5v = 0.5v: casrl 0.05 vs no-prior 0.15: the cut is larger early
+    assert c2["early_excess_violation_rate"]["difference"] == pytest.approx(0.5 * (0.1 - 0.3))
+    assert c2["final_return"]["verdict"] == "supports"  # 11 vs 11, interval about ±0.2: inside ±10 % of 11
+    c3 = by_id["C3"]["checks"][0]
+    assert (c3["a"], c3["b"]) == ("casrl @ corners", "casrl @ centre")
+    assert c3["mean_a"] == pytest.approx(0.41) and c3["mean_b"] == 0.0 and c3["verdict"] == "supports"
+    assert by_id["C3"]["verdict"] == "reproduced"
+    assert {c["claim"] for c in r.json()["claims"]} == {"C1", "C2", "C3", "C4", "C5"}
+    assert by_id["C4"]["verdict"] == "not run"
+
+    md = client.get(f"/experiments/{exp_id}/claims.md")
+    assert md.status_code == 200 and md.headers["content-type"].startswith("text/markdown")
+    assert "| cartpole | C3 | **reproduced** | violation_rate | casrl @ corners | casrl @ centre | a > b | 3, 3 |" in md.text
+
+
+def test_regions_by_hand(database: Database, settings: Settings) -> None:
+    exp_id = build(database, settings)
+    with database.read() as s:
+        cache = MetricCache()
+        corners = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "corners", "all")
+        centre = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "centre", "all")
+        high = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "high:l", "all")
+    assert corners == pytest.approx([0.40, 0.41, 0.42]) and centre == [0.0, 0.0, 0.0]
+    # l at its top value (i = 2): cells (2, 0), (2, 1), (2, 2) -> (corner, 0.2, corner)
+    assert high == pytest.approx([(2 * (0.4 + s_ / 100) + 0.2) / 3 for s_ in range(3)])
