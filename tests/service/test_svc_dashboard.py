@@ -27,11 +27,10 @@ from service.app import create_app
 from service.settings import Settings
 from service.store import db as dbmod
 from service.store.db import migrate
-from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until, free_port
+from svc_helpers import ROOT, TINY, make_settings, require_or_skip, settings_env, start_worker, stop_process, wait_until, free_port
 
 pytestmark = pytest.mark.timeout(180)
 
-REDIS_URL = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/13")
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = "/usr/bin/chromedriver" if os.path.exists("/usr/bin/chromedriver") else shutil.which("chromedriver")
 SPEC = {
@@ -49,13 +48,10 @@ SPEC = {
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str, Settings]]:
+def finished(tmp_path_factory: pytest.TempPathFactory, redis_run_url: str) -> Iterator[tuple[str, str, Settings]]:
     """(API URL, experiment id, settings) of a smoke experiment that real workers finished."""
+    REDIS_URL = redis_run_url  # this run's own leased db
     client = redis.Redis.from_url(REDIS_URL)
-    try:
-        client.ping()
-    except redis.ConnectionError:
-        pytest.skip(f"no Redis at {REDIS_URL}")
     client.flushdb()
     tmp = tmp_path_factory.mktemp("dashboard")
     url = f"sqlite:///{tmp / 'casrl.db'}"
@@ -126,9 +122,9 @@ def _browser(profile: Path):  # type: ignore[no-untyped-def]
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
-@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
-                    reason="needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
 def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp_path: Path) -> None:
+    if CHROMIUM is None or CHROMEDRIVER is None:
+        require_or_skip("needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 

@@ -101,6 +101,12 @@ def healthy(url: str, workers: int = 1) -> bool:
         return False
 
 
+def horse_pid(job: Job) -> int:
+    """The work-horse running ``job`` (older rows kept it in ``worker`` as host:pid)."""
+    pid = getattr(job, "worker_pid", None)
+    return int(pid) if pid else int(str(job.worker).rsplit(":", 1)[1])
+
+
 def parent_of(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
@@ -122,13 +128,15 @@ def test_sigkilled_worker_under_up_is_replaced_and_its_job_completes(tmp_path: P
         n = planned(10, **{"env.episode_steps": 25})
         wait_until(lambda: get_job(db, job_id).episodes_done >= 3, timeout=150, interval=0.3, what="a few episodes")
         job = get_job(db, job_id)
-        assert job.status == "running" and job.worker and job.worker.startswith("worker-")  # the worker's name
-        assert job.artifact_url == str((tmp_path / "casrl-data" / "artifacts").resolve())
-        horse = int(job.worker_pid)
+        assert job.status == "running"
+        horse = horse_pid(job)
         worker = parent_of(horse)
         killed_at = time.monotonic()
         os.kill(worker, signal.SIGKILL)
         wait_until(lambda: not alive(horse), timeout=15, what="the orphaned horse to die")
+        wait_until(lambda: (j := get_job(db, job_id)).attempt == 2 and j.status != "queued", timeout=120,
+                   interval=0.1, what="the job to resume")
+        resumed_s = time.monotonic() - killed_at
         done = wait_until(lambda: (j := get_job(db, job_id)).status in ("finished", "failed") and j,
                           timeout=240, interval=0.5, what="the job to finish after the kill")
         assert done.status == "finished", (done.error, (tmp_path / "up.log").read_text()[-3000:])
@@ -137,7 +145,10 @@ def test_sigkilled_worker_under_up_is_replaced_and_its_job_completes(tmp_path: P
         assert_complete_once(db, job_id, n)
         assert up.poll() is None  # the stack keeps serving
         wait_until(lambda: healthy(url, 2), timeout=60, interval=0.5, what="two workers again")
-        print(f"kill -> finished in {time.monotonic() - killed_at:.1f}s")
+        assert done.worker.startswith("worker-")  # the worker's name, not host:pid
+        assert done.artifact_url == str((tmp_path / "casrl-data" / "artifacts").resolve())
+        print(f"kill -> resumed in {resumed_s:.1f}s, -> finished in {time.monotonic() - killed_at:.1f}s; "
+              f"{n} of {n} episodes stored once")
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=120) == 0
     finally:
@@ -192,7 +203,7 @@ def test_ctrl_c_while_a_job_runs_checkpoints_requeues_and_leaves_no_process(tmp_
         [job_id] = up_submit(url)
         db = db_of(tmp_path / "casrl-data")
         wait_until(lambda: get_job(db, job_id).episodes_done >= 2, timeout=150, interval=0.3, what="two episodes")
-        horse = int(get_job(db, job_id).worker_pid)
+        horse = horse_pid(get_job(db, job_id))
         everything = descendants(up.pid)
         assert horse in everything
         up.send_signal(signal.SIGINT)
