@@ -183,3 +183,36 @@ def test_regions_by_hand(database: Database, settings: Settings) -> None:
     assert corners == pytest.approx([0.40, 0.41, 0.42]) and centre == [0.0, 0.0, 0.0]
     # l at its top value (i = 2): cells (2, 0), (2, 1), (2, 2) -> (corner, 0.2, corner)
     assert high == pytest.approx([(2 * (0.4 + s_ / 100) + 0.2) / 3 for s_ in range(3)])
+
+
+# ----------------------------------------------------------------------------- the study's specs
+@pytest.mark.parametrize(("path", "seeds", "methods"), [
+    ("examples/paper-cartpole.yaml", 5, {"casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo"}),
+    ("examples/paper-feeding.yaml", 3, {"casrl", "casrl-no-prior", "pets"}),
+])
+def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods: set[str]) -> None:
+    from casrl.registry import disturbance_space
+    from casrl.run import resolve_config
+    from casrl.spec import RunSpec
+
+    from service.spec import load_spec_file
+    from svc_helpers import ROOT
+
+    spec = load_spec_file(ROOT / path)
+    spec.check_configs()
+    assert len(spec.seed_list) >= seeds and {m.name for m in spec.methods} == methods
+    budgets = {}
+    for plan in spec.expand():
+        cfg = resolve_config(RunSpec(**plan.run_spec))
+        budgets[plan.method] = cfg.adapt_episodes
+        space = disturbance_space(plan.env)
+        cells = space.grid(cfg.eval.grid_size, cfg.eval.grid_axes)
+        varied = {n for n in space.names if len({c.params[n] for c in cells}) > 1}
+        for name in varied:  # every varied parameter reaches both ends of T_adapt
+            assert {c.params[name] for c in cells} >= {space[name].low, space[name].high}
+        if plan.env == "cartpole":
+            assert varied == set(space.names)  # so the corners of T_adapt are cells
+        else:
+            assert "a_f" in varied
+    assert min(budgets.values()) >= 20
+    assert len({v for m, v in budgets.items() if m != "pcpo"}) == 1  # one budget for every method but PCPO
