@@ -481,3 +481,32 @@ def _import_rows(
 
 
 __all__ = ["Export", "ExportError", "ImportResult", "export_experiment", "import_export", "open_export", "read_manifest"]
+
+
+# ----------------------------------------------------------------------------- as one archive (HTTP)
+#: the largest export POST /experiments/import accepts
+MAX_ARCHIVE_BYTES = 2 << 30
+
+
+def pack(root: Path, target: Path) -> None:
+    """An export folder as a gzipped tar (``target``), paths relative to the folder."""
+    import tarfile
+
+    with tarfile.open(target, "w:gz") as tar:
+        for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
+            tar.add(path, arcname=path.relative_to(root).as_posix(), recursive=False)
+
+
+def unpack(archive: Path, target: Path) -> None:
+    """Extract an uploaded export; only plain files and folders under ``target`` (the 'data' filter)."""
+    import tarfile
+
+    with tarfile.open(archive, "r:gz") as tar:
+        try:
+            tar.extractall(target, filter="data")
+        except tarfile.FilterError as exc:
+            raise ExportError(f"archive refused: {exc}") from exc
+    entries = [p for p in target.iterdir()]
+    if len(entries) == 1 and entries[0].is_dir() and not (target / MANIFEST).exists():
+        for p in entries[0].iterdir():  # a folder packed with its own name on top
+            p.rename(target / p.name)

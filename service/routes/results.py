@@ -11,9 +11,11 @@ from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
-from fastapi.responses import StreamingResponse
+from fastapi.responses import FileResponse, StreamingResponse
+from starlette.background import BackgroundTask
 
-from service import analysis, claims, exports, figures
+from service import analysis, claims, exports, figures, transfer
+from service.auth import require_write
 from service.context import ServiceContext
 from service.metric_cache import MetricCache
 from service.routes.deps import EXPERIMENT_ID, ctx
@@ -243,3 +245,71 @@ def export_metrics(
         media_type=exports.FORMATS[fmt],
         headers={"Content-Disposition": f'attachment; filename="{experiment_id}-metrics.{fmt}"'},
     )
+
+
+# ----------------------------------------------------------------------------- export / import (casrl export / import over HTTP)
+@router.get("/{experiment_id}/export.tar.gz", responses={**ERRORS, 200: {"content": {"application/gzip": {}}}}, response_class=FileResponse)
+def export_archive(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    checkpoints: Annotated[bool, Query(description="also the newest checkpoint of every unfinished job")] = False,
+) -> FileResponse:
+    """``casrl export`` as one gzipped tar: experiment.json, spec.yaml, jobs.json, metrics.csv, episodes.csv[, checkpoints/]."""
+    import shutil
+    import tempfile
+    from pathlib import Path as FsPath
+
+    work = FsPath(tempfile.mkdtemp(prefix="casrl-export-"))
+    try:
+        transfer.export_experiment(c.db, experiment_id, work / "export", c.artifacts, checkpoints=checkpoints)
+        transfer.pack(work / "export", work / "export.tar.gz")
+    except KeyError as exc:
+        shutil.rmtree(work, ignore_errors=True)
+        raise HTTPException(404, f"no experiment {experiment_id}") from exc
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return FileResponse(
+        work / "export.tar.gz",
+        media_type="application/gzip",
+        filename=f"{experiment_id}-export.tar.gz",
+        background=BackgroundTask(shutil.rmtree, work, ignore_errors=True),
+    )
+
+
+@router.post(
+    "/import",
+    dependencies=[Depends(require_write)],
+    responses={401: {"model": ErrorOut}, 413: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    openapi_extra={"requestBody": {"content": {"application/gzip": {"schema": {"type": "string", "format": "binary"}}}, "required": True}},
+)
+async def import_archive(request: Request, c: ServiceContext = Depends(ctx)) -> dict[str, Any]:
+    """``casrl import`` over HTTP: the body is an export as a gzipped tar (what ``export.tar.gz`` serves). Idempotent."""
+    import shutil
+    import tarfile
+    import tempfile
+    from pathlib import Path as FsPath
+
+    from starlette.concurrency import run_in_threadpool
+
+    work = FsPath(tempfile.mkdtemp(prefix="casrl-import-"))
+    try:
+        size = 0
+        with (work / "upload.tar.gz").open("wb") as fh:
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > transfer.MAX_ARCHIVE_BYTES:
+                    raise HTTPException(413, f"an export archive may be at most {transfer.MAX_ARCHIVE_BYTES} bytes")
+                fh.write(chunk)
+
+        def load() -> dict[str, Any]:
+            (work / "export").mkdir()
+            transfer.unpack(work / "upload.tar.gz", work / "export")
+            return transfer.import_export(c.db, work / "export", c.artifacts).as_dict()
+
+        try:
+            return await run_in_threadpool(load)
+        except (transfer.ExportError, tarfile.TarError, EOFError, OSError, ValueError, KeyError, TypeError) as exc:
+            raise HTTPException(422, f"not an importable export: {type(exc).__name__}: {exc}") from exc
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

@@ -184,3 +184,26 @@ def test_import_then_report_rebuilds_figures_and_claims(database: Database, sett
     assert "| cartpole | C1 |" in claims_md and "not run" in claims_md  # maml is not in this experiment
     summary = json.loads((report_dir / "summary.json").read_text())
     assert {m["method"] for m in summary["methods"]} == {"casrl", "pets"} and summary["comparisons"]
+
+
+def test_export_and_import_over_http(database: Database, settings: Settings, target_url: str, tmp_path: Path) -> None:
+    """GET /experiments/{id}/export.tar.gz from one service, POST /experiments/import to another."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from svc_helpers import make_settings
+
+    exp_id, _ = build_known(database, settings)
+    target_settings = make_settings(tmp_path / "other", target_url, settings.redis_url)
+    with TestClient(create_app(settings)) as source, TestClient(create_app(target_settings)) as target:
+        archive = source.get(f"/experiments/{exp_id}/export.tar.gz")
+        assert archive.status_code == 200 and archive.headers["content-type"] == "application/gzip"
+        assert source.get("/experiments/exp_0000000000000000/export.tar.gz").status_code == 404
+        first = target.post("/experiments/import", content=archive.content, headers={"content-type": "application/gzip"})
+        assert first.status_code == 200, first.text
+        assert first.json()["created"] is True and first.json()["metric_rows_added"] == len(metric_rows(database, exp_id))
+        again = target.post("/experiments/import", content=archive.content)
+        assert (again.json()["created"], again.json()["metric_rows_added"], again.json()["jobs_added"]) == (False, 0, 0)
+        assert target.post("/experiments/import", content=b"not a tar").status_code == 422
+        assert target.get(f"/experiments/{exp_id}/metrics.csv").content == source.get(f"/experiments/{exp_id}/metrics.csv").content
+    assert metric_rows(Database.from_url(target_url), exp_id) == metric_rows(database, exp_id)
