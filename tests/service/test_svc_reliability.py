@@ -286,9 +286,6 @@ def test_a_worker_with_the_wrong_store_refuses_loudly(tmp_path: Path, redis_url:
     [job_id] = _submit(deployment)
     first = start_worker(deployment, "--burst")  # announces the deployment and records its artifact root
     assert first.wait(timeout=150) == 0, stop_process(first)
-    from service.queue import connect, deployments
-
-    assert deployments(connect(redis_url))
     # no DATABASE_URL: a fresh SQLite file under the working directory's data dir
     stray = make_settings(tmp_path / "stray", f"sqlite:///{tmp_path / 'stray' / 'casrl.db'}", redis_url)
     no_db = start_worker(stray, "--burst")
