@@ -25,7 +25,7 @@ from service.schemas import (
     ProgressOut,
     brief,
 )
-from service.spec import ExperimentSpec, SpecError
+from service.spec import ExperimentSpec, SpecError, placement_warning
 from service.store import jobs as transitions
 from service.store import queries
 from service.store.models import JOB_STATUSES
@@ -89,6 +89,11 @@ def submit(
         except RedisError as exc:
             log.warning("enqueue failed: %s; the reaper delivers the stored jobs when Redis answers", exc)
             warnings.append("queue unavailable: jobs are stored and will be delivered when Redis answers")
+        try:  # accepted either way: a worker for that queue may start later
+            if (unserved := placement_warning(spec, c.queue.served_queues())) is not None:
+                warnings.append(unserved)
+        except RedisError:
+            pass
     if not created.created:
         response.status_code = status.HTTP_200_OK
     with c.db.read() as session:
