@@ -368,8 +368,8 @@ def placement_warning(spec: ExperimentSpec, served: set[str]) -> str | None:
     device = spec.resources.device
     what = "cuda" if device.startswith("cuda") else queue
     return (
-        f"resources: no live worker serves queue {queue!r} (device {device}); the jobs wait for a {what} worker "
-        f"(start one with: CASRL_QUEUES={queue} casrl worker)"
+        f"resources: waiting for a {what} worker: no live worker serves queue {queue!r} (device {device}); "
+        f"start one with CASRL_QUEUES={queue} casrl worker"
     )
 
 

@@ -432,3 +432,13 @@ def test_unbounded_sizes_are_refused(live_api: str, body: dict, field: str) -> N
     r = httpx.post(f"{live_api}/experiments", json=spec, timeout=60)
     assert r.status_code == 422, r.text[:300]
     assert r.json()["message"].startswith(field), r.json()["message"]
+
+
+def test_a_queue_no_worker_serves_is_accepted_with_a_warning(live_api: str) -> None:
+    """Once: ``device: cuda:99`` got a plain 201 and waited on the gpu queue forever, silently."""
+    spec = {"name": "gpu", "env": "cartpole", "methods": ["casrl"], "resources": {"device": "cuda:99"}}
+    r = httpx.post(f"{live_api}/experiments", json=spec, timeout=60)
+    assert r.status_code == 201, r.text[:300]
+    assert any("waiting for a cuda worker" in w for w in r.json()["warnings"]), r.json()["warnings"]
+    cpu = httpx.post(f"{live_api}/experiments", json={**spec, "seeds": [5], "resources": {"device": "cpu"}}, timeout=60)
+    assert any("waiting for a cpu worker" in w for w in cpu.json()["warnings"])  # no worker at all here
