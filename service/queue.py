@@ -69,11 +69,12 @@ def backoff() -> ExponentialWithJitterBackoff:
     return ExponentialWithJitterBackoff(base=0.25, cap=10.0)
 
 
-def connect(url: str, timeout: float | None = 5.0, socket_timeout: float | None = None, retries: int = 3) -> Redis:
+def connect(url: str, timeout: float | None = 5.0, socket_timeout: float | None = None, retries: int = 1) -> Redis:
     """``socket_timeout`` stays None for workers: RQ blocks on BLPOP for minutes.
 
     ``retries``: each command is retried this many times on a connection error or a
-    timeout, with ``backoff()`` between tries (about 40 s in all for 8).
+    timeout, with ``backoff()`` between tries.  The API keeps it low (a request should
+    fail fast, the reaper redelivers); workers ride out a restart with 8 (about 40 s).
     """
     return Redis.from_url(
         url,
