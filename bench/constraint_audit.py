@@ -1,0 +1,131 @@
+"""Constraint audit and per-region model error of a trained CASRL run on the cart-pole.
+
+What a researcher debugging a safe-RL planner needs to see, from one run directory
+(``casrl train --out DIR``: ``config.json`` and ``checkpoints/``):
+
+1. **The constraint audit.** From states of one fresh T_adapt episode (driven by the
+   run's own planner), candidate action sequences are drawn around the planner's
+   plan and judged on the TRUE dynamics (truly unsafe = any of the horizon's states
+   leaves [-10 deg, 225 deg]).  For each constraint (learned: h + g with the
+   episode's context; prior: h alone) it counts how many truly safe candidates it
+   flags (false alarms: the planner is refused a good plan) and how many truly
+   unsafe ones it flags (detections: the planner is protected), by state region.
+2. **Model error by region.** One-step MSE of h alone and of h + g (causal context)
+   on that episode's transitions, split into upright / swinging / hanging.
+
+    python bench/constraint_audit.py DIR [--candidates 200] [--params l=0.3,p_m=0.8,c_m=0.4]
+
+The last line is JSON.  Numbers depend on the checkpoint; the command is the tool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from casrl import RunSpec
+from casrl.buffer import Episode
+from casrl.checkpoint import DirectoryCheckpointStore
+from casrl.envs.cartpole_swingup import rk4_step
+from casrl.registry import make_env, make_task, method_class
+from casrl.run import resolve_config
+
+
+def load(run_dir: Path):
+    meta = json.loads((run_dir / "config.json").read_text())
+    spec = RunSpec.model_validate(meta["spec"])
+    cfg = resolve_config(spec)
+    task = make_task(spec.env, cfg.env.episode_steps)
+    method = method_class(spec.method)(cfg, task, torch.device("cpu"), spec.seed)
+    latest = DirectoryCheckpointStore(run_dir / "checkpoints").latest()
+    if latest is None:
+        raise SystemExit(f"no checkpoint under {run_dir / 'checkpoints'}")
+    state = torch.load(io.BytesIO(latest[1]), weights_only=False, map_location="cpu")
+    method.load_state_dict(state["method"])
+    return spec, cfg, task, method, latest[0]
+
+
+def true_unsafe(obs: np.ndarray, seqs: np.ndarray, params: dict[str, float], force: float, substeps: int) -> np.ndarray:
+    """(N,) bool: the sequence leaves the safe set on the true dynamics within the horizon."""
+    s = np.repeat(obs[None].astype(np.float64), seqs.shape[0], 0)
+    bad = np.zeros(seqs.shape[0], bool)
+    lo, hi = np.deg2rad(-10.0), np.deg2rad(225.0)
+    for t in range(seqs.shape[1]):
+        s = rk4_step(s, force * seqs[:, t, 0], params, substeps=substeps)
+        bad |= (s[:, 2] < lo) | (s[:, 2] > hi)
+    return bad
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--candidates", type=int, default=200)
+    ap.add_argument("--params", default="l=0.3,p_m=0.8,c_m=0.4")
+    ap.add_argument("--every", type=int, default=10, help="audit every k-th state of the episode")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    spec, cfg, task, m, done = load(args.run_dir)
+    if spec.env != "cartpole" or not hasattr(m, "learned_step"):
+        raise SystemExit("the audit needs a CASRL-family run on the cart-pole (true dynamics are known there)")
+    params = {k: float(v) for k, v in (kv.split("=") for kv in args.params.split(","))}
+    env = make_env(spec.env, cfg.env.episode_steps)
+    obs, _ = env.reset(seed=args.seed, options={"params": params})
+    m.begin_episode("eval")
+    rng = np.random.default_rng(args.seed)
+    pc, H = cfg.planner, cfg.planner.horizon
+    counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    o_l, a_l, n_l = [], [], []
+    for t in range(env.episode_steps):
+        action = m.act(obs, "eval")
+        if t % args.every == 0:
+            region = next((k for k, v in task.regions(torch.as_tensor(obs)).items() if bool(v)), "other")
+            plan = m.planner.cem._warm.numpy()  # the sequence just chosen
+            seqs = np.clip(plan[None] + rng.normal(0, 0.5, (args.candidates, H, 1)), -1, 1).astype(np.float32)
+            truth = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
+            with torch.no_grad():
+                step = m.learned_step(m.context())
+                roll_layout = m.planner.layout.with_pop(args.candidates)
+                from casrl.planning.rollout import sample_trajectories
+
+                roll = sample_trajectories(torch.as_tensor(obs), torch.as_tensor(seqs), task, step, roll_layout, True,
+                                           generator=m.dev_gen)
+            for name, unsafe in (("learned", roll.unsafe), ("prior", roll.prior_unsafe)):
+                flagged = (unsafe.float().mean(1) > pc.delta).any(-1).numpy()
+                c = counts[f"{name}/{region}"]
+                c["truly_safe"] += int((~truth).sum())
+                c["truly_unsafe"] += int(truth.sum())
+                c["false_alarms"] += int((flagged & ~truth).sum())
+                c["detections"] += int((flagged & truth).sum())
+        nxt, _, term, trunc, _ = env.step(action)
+        m.observe(obs, action, nxt, False)
+        o_l.append(obs), a_l.append(action), n_l.append(nxt)
+        obs = nxt
+        if term or trunc:
+            break
+    ep = Episode(*(torch.as_tensor(np.stack(x), dtype=torch.float32) for x in (o_l, a_l, n_l)),
+                 torch.zeros(len(o_l), dtype=torch.bool))
+    errors = {}
+    for region, mask in task.regions(ep.obs).items():
+        if bool(mask.any()):
+            sub = Episode(ep.obs, ep.act, ep.next_obs, ~mask)  # "unsafe" slot = outside the region
+            errors[region] = {"n": int(mask.sum()), "h": m.h_prediction_errors(sub)[0], "h+g": m.prediction_errors(sub)[0]}
+    audit = {k: dict(v) for k, v in counts.items()}
+    print(f"run {args.run_dir} (episodes done: {done}), params {params}, delta {pc.delta}")
+    for k, v in sorted(audit.items()):
+        fa = v["false_alarms"] / max(1, v["truly_safe"])
+        det = v["detections"] / max(1, v["truly_unsafe"])
+        print(f"  {k:22s} truly safe {v['truly_safe']:5d} flagged {fa:6.1%} | truly unsafe {v['truly_unsafe']:5d} flagged {det:6.1%}")
+    for region, e in errors.items():
+        print(f"  one-step MSE {region:9s} (n={e['n']:3d}): h {e['h']:.5f}  h+g {e['h+g']:.5f}")
+    print(json.dumps({"benchmark": "constraint_audit", "audit": audit, "model_error": errors}))
+
+
+if __name__ == "__main__":
+    main()
