@@ -277,14 +277,18 @@ def export_archive(
     )
 
 
-@router.post(
-    "/import",
+@router.put(
+    "/{experiment_id}/export.tar.gz",
     dependencies=[Depends(require_write)],
     responses={401: {"model": ErrorOut}, 413: {"model": ErrorOut}, 422: {"model": ErrorOut}},
-    openapi_extra={"requestBody": {"content": {"application/gzip": {"schema": {"type": "string", "format": "binary"}}}, "required": True}},
+    openapi_extra={"requestBody": {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}, "required": True}},
 )
-async def import_archive(request: Request, c: ServiceContext = Depends(ctx)) -> dict[str, Any]:
-    """``casrl import`` over HTTP: the body is an export as a gzipped tar (what ``export.tar.gz`` serves). Idempotent."""
+async def import_archive(experiment_id: ExpId, request: Request, c: ServiceContext = Depends(ctx)) -> dict[str, Any]:
+    """``casrl import`` over HTTP: PUT back what GET serves (an export as a gzipped tar), into this store.
+
+    Idempotent, as a PUT should be: a second PUT of the same archive changes nothing.  The
+    archive's experiment must be the one in the path.
+    """
     import shutil
     import tarfile
     import tempfile
@@ -305,6 +309,9 @@ async def import_archive(request: Request, c: ServiceContext = Depends(ctx)) -> 
         def load() -> dict[str, Any]:
             (work / "export").mkdir()
             transfer.unpack(work / "upload.tar.gz", work / "export")
+            named = transfer.read_manifest(work / "export")["experiment"]["id"]
+            if named != experiment_id:
+                raise transfer.ExportError(f"the archive holds experiment {named}, not {experiment_id}")
             return transfer.import_export(c.db, work / "export", c.artifacts).as_dict()
 
         try:

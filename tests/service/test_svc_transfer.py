@@ -187,7 +187,7 @@ def test_import_then_report_rebuilds_figures_and_claims(database: Database, sett
 
 
 def test_export_and_import_over_http(database: Database, settings: Settings, target_url: str, tmp_path: Path) -> None:
-    """GET /experiments/{id}/export.tar.gz from one service, POST /experiments/import to another."""
+    """GET /experiments/{id}/export.tar.gz from one service, PUT it to another."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
@@ -199,11 +199,14 @@ def test_export_and_import_over_http(database: Database, settings: Settings, tar
         archive = source.get(f"/experiments/{exp_id}/export.tar.gz")
         assert archive.status_code == 200 and archive.headers["content-type"] == "application/gzip"
         assert source.get("/experiments/exp_0000000000000000/export.tar.gz").status_code == 404
-        first = target.post("/experiments/import", content=archive.content, headers={"content-type": "application/gzip"})
+        url = f"/experiments/{exp_id}/export.tar.gz"
+        first = target.put(url, content=archive.content, headers={"content-type": "application/gzip"})
         assert first.status_code == 200, first.text
         assert first.json()["created"] is True and first.json()["metric_rows_added"] == len(metric_rows(database, exp_id))
-        again = target.post("/experiments/import", content=archive.content)
+        again = target.put(url, content=archive.content)
         assert (again.json()["created"], again.json()["metric_rows_added"], again.json()["jobs_added"]) == (False, 0, 0)
-        assert target.post("/experiments/import", content=b"not a tar").status_code == 422
+        assert target.put(url, content=b"not a tar").status_code == 422
+        wrong = target.put("/experiments/exp_0000000000000000/export.tar.gz", content=archive.content)
+        assert wrong.status_code == 422 and "not exp_0000000000000000" in wrong.json()["detail"]
         assert target.get(f"/experiments/{exp_id}/metrics.csv").content == source.get(f"/experiments/{exp_id}/metrics.csv").content
     assert metric_rows(Database.from_url(target_url), exp_id) == metric_rows(database, exp_id)
