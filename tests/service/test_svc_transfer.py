@@ -77,6 +77,10 @@ def test_round_trip_keeps_every_row_and_every_number(database: Database, setting
     jobs = json.loads((out / "jobs.json").read_text())
     assert all(j["config"]["adapt_episodes"] == 4 and len(j["run_key"]) == 64 for j in jobs)
     assert all(j["config_matches_run_key"] for j in jobs)
+    from service.spec import load_spec_file
+
+    with database.read() as s:
+        assert load_spec_file(out / "spec.yaml").spec_hash() == s.get(Experiment, exp_id).spec_hash  # resubmittable as is
 
     target = Database.from_url(target_url)
     result = import_export(target, out)
