@@ -468,6 +468,11 @@ class PlanningDecoder:
         model, n = self.model, q.shape[0]
         heads, dk = model.heads, model.dk
         qh = q.view(n, heads, dk)
+        # off the CPU, reading the bound back would stall the device once per horizon step
+        # (a host sync inside the rollout loop), so accelerators always take the max-shifted softmax
+        if q.device.type != "cpu":
+            att = _attend(qh.transpose(0, 1)[None], self.ctx.keys, self.ctx.values, None)[0]
+            return att.transpose(0, 1).reshape(n, -1)
         c = qh.norm(dim=-1) * self.key_norm_max  # Cauchy-Schwarz bound per row and head
         if float(c.max()) > _SHIFT_BOUND:  # rare: max-shifted softmax, as in _attend
             att = _attend(qh.transpose(0, 1)[None], self.ctx.keys, self.ctx.values, None)[0]
