@@ -129,6 +129,7 @@ def test_sigkilled_worker_under_up_is_replaced_and_its_job_completes(tmp_path: P
         wait_until(lambda: get_job(db, job_id).episodes_done >= 3, timeout=150, interval=0.3, what="a few episodes")
         job = get_job(db, job_id)
         assert job.status == "running"
+        stored_at_kill = job.episodes_done
         horse = horse_pid(job)
         worker = parent_of(horse)
         killed_at = time.monotonic()
@@ -141,7 +142,8 @@ def test_sigkilled_worker_under_up_is_replaced_and_its_job_completes(tmp_path: P
                           timeout=240, interval=0.5, what="the job to finish after the kill")
         assert done.status == "finished", (done.error, (tmp_path / "up.log").read_text()[-3000:])
         assert done.attempt == 2 and done.lost_count == 1
-        assert done.summary["resumed_from"] >= 3
+        # the newest checkpoint may trail the stored rows by the episode in flight (rows first, then the checkpoint)
+        assert done.summary["resumed_from"] >= stored_at_kill - 1
         assert_complete_once(db, job_id, n)
         assert up.poll() is None  # the stack keeps serving
         wait_until(lambda: healthy(url, 2), timeout=60, interval=0.5, what="two workers again")

@@ -126,7 +126,9 @@ def test_sigkilled_worker_is_resumed_by_another(db: str, tmp_path: Path, redis_u
         log = stop_process(second)
     assert j.status == "finished", (j.error, log[-3000:])
     assert j.attempt == 2 and j.lost_count == 1
-    assert j.summary["resumed_from"] >= 3  # resumed from its checkpoint, not from scratch
+    # resumed from its checkpoint, not from scratch; episodes_done counts stored rows, which are written just
+    # before each checkpoint, so the checkpoint may trail them by the episode in flight
+    assert j.summary["resumed_from"] >= 2
     assert_metrics_exactly_once(settings, job_id, n)
 
 
