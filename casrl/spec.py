@@ -7,7 +7,7 @@ here plus dotted ``overrides`` (``{"cem.population": 100}``).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 

@@ -75,12 +75,50 @@ class Method(ABC):
         """
 
     # ---- checkpoints ----------------------------------------------------------------
+    #: attributes a checkpoint holds, by name; each class lists only its own (the MRO adds them up)
+    checkpointed: ClassVar[tuple[str, ...]] = ("generator", "np_rng")
+
+    def _checkpointed(self) -> list[str]:
+        names: list[str] = []
+        for cls in reversed(type(self).__mro__):
+            for name in cls.__dict__.get("checkpointed", ()):
+                if name not in names:
+                    names.append(name)
+        return names
+
     def state_dict(self) -> dict[str, Any]:
-        return {"generator": self.generator.get_state(), "np_rng": self.np_rng.bit_generator.state}
+        """Everything a resumed run needs to produce the same numbers (models, optimisers, buffers, RNGs, counters)."""
+        return {name: snapshot(getattr(self, name)) for name in self._checkpointed()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.generator.set_state(state["generator"])
-        self.np_rng.bit_generator.state = state["np_rng"]
+        for name in self._checkpointed():
+            restored = restore(getattr(self, name), state[name])
+            if restored is not None:
+                setattr(self, name, restored)
+
+
+def snapshot(obj: Any) -> Any:
+    """One attribute's checkpoint state: ``state_dict()`` of stateful objects, RNG states, or the value."""
+    if isinstance(obj, torch.Generator):
+        return obj.get_state()
+    if isinstance(obj, np.random.Generator):
+        return obj.bit_generator.state
+    if hasattr(obj, "state_dict"):
+        return obj.state_dict()
+    return obj
+
+
+def restore(current: Any, state: Any) -> Any:
+    """Load ``state`` into a stateful attribute in place (returns None), or return the plain value to set."""
+    if isinstance(current, torch.Generator):
+        current.set_state(state)
+    elif isinstance(current, np.random.Generator):
+        current.bit_generator.state = state
+    elif hasattr(current, "load_state_dict"):
+        current.load_state_dict(state)
+    else:
+        return state
+    return None
 
 
 class ContextRecorder:

@@ -9,7 +9,7 @@ constraint) in one batch, and scores candidates by CVaR of the augmented return.
 
 from __future__ import annotations
 
-from typing import Any
+
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ from casrl.planning.rollout import JointStep, StepFn
 class CASRL(ModelBasedMethod):
     name = "casrl"
     learned_latent = True
+    checkpointed = ("g", "g_opt", "replay", "g_ready")
 
     @classmethod
     def validate_config(cls, cfg: Config) -> None:
@@ -203,23 +204,6 @@ class CASRL(ModelBasedMethod):
         mean, _ = self.g.decode(ctx, xs[:, None], ctx.prior_mu[:, None])
         pred = self.h_mean_next(episode.obs, episode.act) + mean[:, 0].float() * self.h.out_norm.std
         return masked_mse(pred.cpu(), episode.next_obs, episode.unsafe)
-
-    # ---- checkpoints --------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            **super().state_dict(),
-            "g": self.g.state_dict(),
-            "g_opt": self.g_opt.state_dict(),
-            "replay": self.replay.state_dict(),
-            "g_ready": self.g_ready,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.g.load_state_dict(state["g"])
-        self.g_opt.load_state_dict(state["g_opt"])
-        self.replay.load_state_dict(state["replay"])
-        self.g_ready = state["g_ready"]
 
 
 class CASRLNoPrior(CASRL):

@@ -32,7 +32,7 @@ Choices, and why:
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -68,6 +68,8 @@ class MAMLConfig(BaseModel):
 class MAML(ContextRecorder, Method):
     settings_model = MAMLConfig
     name = "maml"
+    checkpointed = ("model", "opt", "pretrain_data", "replay", "planner", "pretrain_episodes_done", "trained",
+                    "norm_fitted", "meta_updates", "dev_gen")
     preset = {
         "all": {"planner": {"particles": 1}},
         "smoke": {"method": {"hidden": [32, 32], "meta_batch": 4, "pretrain_updates": 20, "updates_per_episode": 10}},
@@ -197,32 +199,3 @@ class MAML(ContextRecorder, Method):
         delta = self.model.out_norm.denormalize(self.model.apply_many(batched, xn[:, None])[:, 0])
         pred = episode.obs + delta.cpu()
         return masked_mse(pred, episode.next_obs, episode.unsafe)
-
-    # ---- checkpoints --------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            **super().state_dict(),
-            "model": self.model.state_dict(),
-            "opt": self.opt.state_dict(),
-            "pretrain_data": self.pretrain_data.state_dict(),
-            "replay": self.replay.state_dict(),
-            "planner": self.planner.state_dict(),
-            "pretrain_episodes_done": self.pretrain_episodes_done,
-            "trained": self.trained,
-            "norm_fitted": self.norm_fitted,
-            "meta_updates": self.meta_updates,
-            "dev_gen": self.dev_gen.get_state(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["opt"])
-        self.pretrain_data.load_state_dict(state["pretrain_data"])
-        self.replay.load_state_dict(state["replay"])
-        self.planner.load_state_dict(state["planner"])
-        self.pretrain_episodes_done = state["pretrain_episodes_done"]
-        self.trained = state["trained"]
-        self.norm_fitted = state["norm_fitted"]
-        self.meta_updates = state["meta_updates"]
-        self.dev_gen.set_state(state["dev_gen"])

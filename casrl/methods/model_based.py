@@ -8,7 +8,7 @@ in what they learn after each episode.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from casrl.planning.rollout import JointStep, ParticleLayout, StepFn
 
 
 class ModelBasedMethod(ContextRecorder, Method):
+    checkpointed = ("h", "h_opt", "pretrain_data", "planner", "pretrain_episodes_done", "h_trained", "dev_gen")
     #: True when every learned particle carries its own latent draw (CASRL's z): its rows never dedupe
     learned_latent: ClassVar[bool] = False
 
@@ -206,26 +207,3 @@ class ModelBasedMethod(ContextRecorder, Method):
             return float("nan"), float("nan")
         pred = self.h_mean_next(episode.obs, episode.act).cpu()
         return masked_mse(pred, episode.next_obs, episode.unsafe)
-
-    # ---- checkpoints --------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            **super().state_dict(),
-            "h": self.h.state_dict(),
-            "h_opt": self.h_opt.state_dict(),
-            "pretrain_data": self.pretrain_data.state_dict(),
-            "planner": self.planner.state_dict(),
-            "pretrain_episodes_done": self.pretrain_episodes_done,
-            "h_trained": self.h_trained,
-            "dev_gen": self.dev_gen.get_state(),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.h.load_state_dict(state["h"])
-        self.h_opt.load_state_dict(state["h_opt"])
-        self.pretrain_data.load_state_dict(state["pretrain_data"])
-        self.planner.load_state_dict(state["planner"])
-        self.pretrain_episodes_done = state["pretrain_episodes_done"]
-        self.h_trained = state["h_trained"]
-        self.dev_gen.set_state(state["dev_gen"])

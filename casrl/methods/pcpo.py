@@ -36,7 +36,7 @@ How it fits the shared run loop, and why:
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -85,6 +85,7 @@ def _flat(tensors: tuple[Tensor, ...]) -> Tensor:
 class PCPO(Method):
     settings_model = PCPOConfig
     name = "pcpo"
+    checkpointed = ("policy", "vf", "cf", "value_opt", "batch", "updates")
     pretrains = False
     preset = {
         "smoke": {"adapt_episodes": 8, "method": {"episodes_per_update": 4, "hidden": [32, 32], "vf_iters": 20}},
@@ -227,24 +228,3 @@ class PCPO(Method):
             self.value_opt.step()
             vf_loss, cf_loss = float(lv.detach()), float(lc.detach())
         return vf_loss, cf_loss
-
-    # ---- checkpoints --------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            **super().state_dict(),
-            "policy": self.policy.state_dict(),
-            "vf": self.vf.state_dict(),
-            "cf": self.cf.state_dict(),
-            "value_opt": self.value_opt.state_dict(),
-            "batch": [dict(ep) for ep in self.batch],
-            "updates": self.updates,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.policy.load_state_dict(state["policy"])
-        self.vf.load_state_dict(state["vf"])
-        self.cf.load_state_dict(state["cf"])
-        self.value_opt.load_state_dict(state["value_opt"])
-        self.batch = [dict(ep) for ep in state["batch"]]
-        self.updates = state["updates"]

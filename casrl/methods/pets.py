@@ -9,7 +9,7 @@ TS-1 (``ts_1``, members re-drawn every step).
 
 from __future__ import annotations
 
-from typing import Any
+
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from casrl.methods.model_based import ModelBasedMethod
 
 class PETS(ModelBasedMethod):
     name = "pets"
+    checkpointed = ("adapt_data",)
     preset = {"all": {"planner": {"prior_constraint": False}}}
 
     def __init__(self, cfg, task, device, seed) -> None:
@@ -43,10 +44,3 @@ class PETS(ModelBasedMethod):
 
     def prediction_errors(self, episode: Episode) -> tuple[float, float]:
         return self.h_prediction_errors(episode)
-
-    def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "adapt_data": self.adapt_data.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self.adapt_data.load_state_dict(state["adapt_data"])
