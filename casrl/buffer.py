@@ -34,7 +34,7 @@ class Episode:
 
 
 class EpisodicReplay:
-    """The last ``capacity`` episodes (REFERENCE: the last 100)."""
+    """The last ``capacity`` episodes (the authors' code replays the last 100)."""
 
     def __init__(self, capacity: int = 100) -> None:
         self.capacity = capacity

@@ -119,7 +119,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "cem": {"population": 40, "elites": 5, "iterations": 2},
         "planner": {"horizon": 8, "particles": 4},
     },
-    # the paper's settings (Sec. VI) and the REFERENCE starting points
+    # the paper's settings (Sec. VI) and the public implementation's starting points
     "paper": {
         "pretrain": {"random_episodes": 5, "mpc_episodes": 10},
         "adapt_episodes": 100,

@@ -29,7 +29,6 @@ from casrl.sinks import MetricsSink
 from casrl.spec import RunSpec
 
 PHASES = ("pretrain", "adapt", "eval")
-_PHASE_CODE = {"pretrain": 0, "adapt": 1, "eval": 2}
 
 
 class RunStopped(Exception):

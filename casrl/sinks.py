@@ -13,9 +13,6 @@ import math
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-#: every record carries these keys; ``metrics`` maps metric name -> float
-RECORD_KEYS = ("phase", "episode", "cell", "params", "metrics")
-
 #: metric names every method emits for every episode
 METRIC_NAMES = (
     "return",

@@ -32,7 +32,3 @@ class Normalizer(nn.Module):
 
     def denormalize(self, x: torch.Tensor) -> torch.Tensor:
         return x * self.std + self.mean
-
-    def denormalize_scale(self, x: torch.Tensor) -> torch.Tensor:
-        """For standard deviations: scale only, no shift."""
-        return x * self.std

@@ -64,9 +64,6 @@ class GaussianPolicy(nn.Module):
         kl = log_std - old_log_std + (old_var + (old_mean - mean) ** 2) / (2 * var) - 0.5
         return kl.sum(-1).mean()
 
-    def entropy(self) -> Tensor:
-        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum()
-
 
 class ValueNet(nn.Module):
     def __init__(self, in_dim: int, hidden: Sequence[int] = (64, 64), activation: str = "tanh") -> None:
