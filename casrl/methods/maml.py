@@ -16,7 +16,7 @@ Choices, and why:
   model is deterministic, so every particle of a candidate would follow the same
   trajectory and CVaR over them equals the single value.  A larger ``particles``
   override is accepted and gives the same plans at proportionally higher cost.
-* **Inner learning rate 0.1**, not the 1e-3 of the GrBAL authors' public
+* **Inner learning rate 0.1**, not the 1e-3 often quoted for GrBAL (its authors' public
   scripts use 0.01).  In standardised units one plain step of 1e-3 barely moves the
   network within our meta-training budget: on cart-pole (40 random-action episodes,
   600 meta-updates, held-out disturbances) the causal one-step error went 0.0616 ->
