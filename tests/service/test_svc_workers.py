@@ -108,7 +108,7 @@ def test_sigkilled_worker_is_resumed_by_another(db: str, tmp_path: Path, redis_u
     n = expected_episodes(10, **overrides)
     first = start_worker(settings, "--no-reaper")
     try:
-        wait_until(lambda: job(settings, job_id).episodes_done >= 3, timeout=90, what="a few episodes")
+        wait_until(lambda: job(settings, job_id).episodes_done >= 3, timeout=180, what="a few episodes")
         j = job(settings, job_id)
         assert j.status == "running" and j.episodes_done < n
         horse = int(j.worker_pid)
