@@ -18,6 +18,8 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
+from casrl.config import PresetName
+
 MAX_JOBS = 10_000
 MAX_GRID_CELLS = 400
 MAX_GRID_AXIS = 50
@@ -165,7 +167,7 @@ class ExperimentSpec(BaseModel):
     episodes: StrictInt | None = Field(
         None, ge=1, le=100_000, description="adaptive episodes (an integer, not a boolean); None keeps the preset's"
     )
-    preset: Literal["smoke", "paper"] = "smoke"
+    preset: PresetName = "smoke"
     overrides: dict[str, Any] = Field(default_factory=dict, description="dotted config keys for every job")
     grid: GridSpec | None = None
     resources: Resources = Field(default_factory=Resources)
