@@ -20,8 +20,8 @@ methods:
   - name: pcpo
     overrides: {adapt_episodes: 200}   # PCPO's own budget; the others keep the 20 below
 seeds: 5
-# TODO(lead): switch to the study planner preset once it exists (preset: study), and drop any override it makes redundant.
-preset: paper
+# the study preset: the paper's settings plus the deviations in docs/deviations.md (iCEM planner), the same for every method
+preset: study
 overrides:
   adapt_episodes: 20                   # not `episodes:`, which would also override PCPO's budget
 grid: {size: {l: 3, p_m: 3, c_m: 3}, episodes_per_cell: 1}

@@ -15,8 +15,8 @@ methods:
   - name: casrl-no-prior
   - name: pets
 seeds: 3
-# TODO(lead): switch to the study planner preset once it exists (preset: study), and drop any override it makes redundant.
-preset: paper
+# the study preset: the paper's settings plus the deviations in docs/deviations.md (iCEM planner), the same for every method
+preset: study
 overrides:
   adapt_episodes: 20
 grid: {size: {a_f: 5, a_theta: 3}, episodes_per_cell: 1}
