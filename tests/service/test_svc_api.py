@@ -85,6 +85,20 @@ def test_bad_spec_is_422_naming_the_field(client: TestClient, change: dict, fiel
     assert any(".".join(map(str, d["loc"][1:])).startswith(field) for d in r.json()["detail"])
 
 
+@pytest.mark.parametrize(
+    ("overrides", "names"),
+    [({"cem.elites": 5000}, "cem.elites"), ({"ensemble.members": 3}, "ensemble.members"),
+     ({"anp.heads": 3}, "anp.heads"), ({"planner.particles": 7}, "planner.particles")],
+)
+def test_cross_field_rules_are_a_422_at_submission(client: TestClient, overrides: dict, names: str) -> None:
+    """Once accepted with 201 and failed in the worker: the library's cross-field rules run at submission."""
+    r = client.post("/experiments", json={**SPEC, "overrides": overrides}, headers=AUTH)
+    assert r.status_code == 422, r.text
+    message = r.json()["message"]
+    assert message.startswith("overrides") and names in message, message
+    assert client.get("/experiments").json()["total"] == 0
+
+
 def test_reads_progress_metrics_and_pagination(client: TestClient, api_settings: Settings) -> None:
     ids = [client.post("/experiments", json={**SPEC, "name": f"e{i}"}, headers=AUTH).json() for i in range(3)]
     page = client.get("/experiments", params={"limit": 2}).json()
