@@ -22,12 +22,10 @@ All spreads are across seeds (see :mod:`service.aggregate`).
 
 from __future__ import annotations
 
-import json
 import math
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -53,21 +51,21 @@ class NotFound(LookupError):
 
 
 # ----------------------------------------------------------------------------- configuration
-@lru_cache(maxsize=256)
-def _config(run_spec_json: str) -> Any:
-    from casrl.run import resolve_config
-    from casrl.spec import RunSpec
-
-    return resolve_config(RunSpec.model_validate(json.loads(run_spec_json)))
-
-
 def job_config(job: JobState) -> Any:
-    """The library's resolved configuration of a job (cached: seeds share it)."""
-    spec = {k: v for k, v in job.run_spec.items() if k not in ("seed", "device", "threads")}
-    return _config(json.dumps(spec, sort_keys=True, default=str))
+    """The job's resolved ``casrl.Config``, as its row stores it.
+
+    Older rows without one have their RunSpec resolved by this library.
+    """
+    from casrl.config import Config
+
+    from service.spec import resolved_config
+
+    return Config.model_validate(job.config if job.config is not None else resolved_config(job.run_spec))
 
 
 def planned_adapt_episodes(job: JobState) -> int:
+    if job.config is not None:
+        return int(job.config.get("adapt_episodes", 0))
     try:
         return int(job_config(job).adapt_episodes)
     except Exception:  # noqa: BLE001 - a stored spec the library no longer accepts: use what was written

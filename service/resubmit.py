@@ -32,15 +32,15 @@ import hashlib
 import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any
 
 from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.orm import Session
 
+from casrl.spec import RunSpec
 from service.queue import Delivery, physical_queue
 from service.settings import Settings
-from service.spec import ExperimentSpec, JobPlan
+from service.spec import ExperimentSpec, resolved_config
 from service.store import jobs as transitions
 from service.store.events import append_event, append_events
 from service.store.models import Episode, Experiment, Job, Metric
@@ -50,27 +50,16 @@ _CHUNK = 500
 
 
 # ----------------------------------------------------------------------------- identity
-@lru_cache(maxsize=512)
-def _config_json(spec_json: str) -> str:
-    from casrl.run import resolve_config
-    from casrl.spec import RunSpec
-
-    return json.dumps(resolve_config(RunSpec.model_validate(json.loads(spec_json))).model_dump(), sort_keys=True)
-
-
-def run_key(run_spec: dict[str, Any]) -> str:
+def run_key(run_spec: RunSpec | dict[str, Any]) -> str:
     """The job's identity: sha256 of its RunSpec (less device, threads) and resolved config."""
-    from casrl.spec import RunSpec
-
-    spec = RunSpec.model_validate(run_spec).model_dump(exclude={"device", "threads"})
-    # the configuration does not depend on the seed: resolve it once per (env, method, settings)
-    config = json.loads(_config_json(json.dumps({k: v for k, v in spec.items() if k != "seed"}, sort_keys=True, default=str)))
-    text = json.dumps({"spec": spec, "config": config}, sort_keys=True)
+    run = run_spec if isinstance(run_spec, RunSpec) else RunSpec.model_validate(run_spec)
+    spec = run.model_dump(exclude={"device", "threads"})
+    text = json.dumps({"spec": spec, "config": resolved_config(run)}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def keyed_plans(spec: ExperimentSpec) -> list[tuple[JobPlan, str]]:
-    return [(plan, run_key(plan.run_spec)) for plan in spec.expand()]
+def keyed_plans(spec: ExperimentSpec) -> list[tuple[RunSpec, str]]:
+    return [(run, run_key(run)) for run in spec.expand()]
 
 
 # ----------------------------------------------------------------------------- outcome
@@ -134,33 +123,8 @@ def find_home(session: Session, name: str, keys: list[str]) -> Experiment | None
     return best
 
 
-def _job_row(exp_id: str, plan: JobPlan, key: str, queue: str, timeout: int, settings: Settings) -> dict[str, Any]:
-    now = utcnow()
-    return {
-        "id": transitions.job_id_for(exp_id, plan.env, plan.method, plan.seed),
-        "experiment_id": exp_id,
-        "key": f"{exp_id}/{plan.env}/{plan.method}/{plan.seed}",
-        "env": plan.env,
-        "method": plan.method,
-        "seed": plan.seed,
-        "run_spec": plan.run_spec,
-        "run_key": key,
-        "queue": queue,
-        "timeout_s": timeout,
-        "status": "queued",
-        "attempt": 1,
-        "max_attempts": settings.max_attempts,
-        "lost_count": 0,
-        "episodes_done": 0,
-        "cancel_requested": False,
-        "enqueued_at": now,
-        "created_at": now,
-        "updated_at": now,
-    }
-
-
 def top_up(
-    session: Session, exp: Experiment, spec: ExperimentSpec, keyed: list[tuple[JobPlan, str]], settings: Settings
+    session: Session, exp: Experiment, spec: ExperimentSpec, keyed: list[tuple[RunSpec, str]], settings: Settings
 ) -> Outcome:
     """Run in ``exp`` only what ``spec`` needs and ``exp`` has not finished or started."""
     queue = physical_queue(spec.queue(), spec.priority)
@@ -172,7 +136,7 @@ def top_up(
     for plan, key in keyed:
         job = existing.get((plan.env, plan.method, plan.seed))
         if job is None:
-            row = _job_row(exp.id, plan, key, queue, timeout, settings)
+            row = transitions.job_row(exp.id, plan, queue, timeout, settings, run_key=key)
             new_rows.append(row)
             deliveries.append(Delivery(row["id"], 1, queue, timeout))
             counts["added"] += 1
@@ -182,7 +146,9 @@ def top_up(
             counts["in_flight"] += 1
         else:  # failed or cancelled: resume from the last checkpoint, where the new spec says
             session.execute(
-                update(Job).where(Job.id == job.id).values(queue=queue, timeout_s=timeout, run_spec=plan.run_spec)
+                update(Job)
+                .where(Job.id == job.id)
+                .values(queue=queue, timeout_s=timeout, run_spec=plan.model_dump(mode="json"), config=resolved_config(plan))
             )
             try:
                 deliveries.append(transitions.retry_job(session, job.id))

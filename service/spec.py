@@ -11,14 +11,15 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
-from casrl.config import PresetName
+from casrl.config import EvalConfig, PresetName
+from casrl.spec import RunSpec
 
 MAX_JOBS = 10_000
 MAX_GRID_CELLS = 400
@@ -113,18 +114,23 @@ class MethodSpec(BaseModel):
         return _check_overrides(v)
 
 
-class GridSpec(BaseModel):
-    """The final evaluation over the disturbance space (the paper's heatmaps)."""
+class EvalGrid(EvalConfig):
+    """The final evaluation over the disturbance space (the paper's heatmaps): the library's
+    ``EvalConfig``, with the spec's field names (``size``, ``axes``) and the service's bounds.
 
-    model_config = ConfigDict(extra="forbid")
+    ``sample_episodes`` left out keeps the preset's.
+    """
 
-    mode: Literal["grid", "sample"] = "grid"
-    size: int | dict[str, int] = Field(3, description="points per axis, or {axis: points}")
-    axes: list[str] | None = Field(None, description="parameters to vary; default: all of the environment's")
+    model_config = ConfigDict(extra="forbid", validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
+
+    grid_size: int | dict[str, int] = Field(3, alias="size", description="points per axis, or {axis: points}")
+    grid_axes: list[str] | None = Field(None, alias="axes", description="parameters to vary; default: all of the environment's")
     episodes_per_cell: int = Field(1, ge=1, le=100)
-    sample_episodes: int | None = Field(None, ge=0, le=10_000, description="episodes in 'sample' mode")
+    sample_episodes: int | None = Field(  # type: ignore[assignment]
+        None, ge=0, le=10_000, description="episodes in 'sample' mode"
+    )
 
-    @field_validator("size")
+    @field_validator("grid_size")
     @classmethod
     def _sizes(cls, v: int | dict[str, int]) -> int | dict[str, int]:
         sizes = v.values() if isinstance(v, dict) else [v]
@@ -136,15 +142,10 @@ class GridSpec(BaseModel):
         return v
 
     def overrides(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "eval.mode": self.mode,
-            "eval.grid_size": self.size,
-            "eval.episodes_per_cell": self.episodes_per_cell,
-        }
-        if self.axes is not None:
-            out["eval.grid_axes"] = list(self.axes)
-        if self.sample_episodes is not None:
-            out["eval.sample_episodes"] = self.sample_episodes
+        """The dotted ``eval.*`` keys this grid sets (mode, size and episodes per cell always)."""
+        data = self.model_dump(by_alias=False, exclude_none=True)
+        out = {f"eval.{k}": data[k] for k in ("mode", "grid_size", "episodes_per_cell")}
+        out.update({f"eval.{k}": data[k] for k in ("grid_axes", "sample_episodes") if k in data})
         return out
 
 
@@ -169,7 +170,7 @@ class ExperimentSpec(BaseModel):
     )
     preset: PresetName = "smoke"
     overrides: dict[str, Any] = Field(default_factory=dict, description="dotted config keys for every job")
-    grid: GridSpec | None = None
+    grid: EvalGrid | None = None
     resources: Resources = Field(default_factory=Resources)
     priority: Literal["low", "normal", "high"] = "normal"
 
@@ -272,31 +273,26 @@ class ExperimentSpec(BaseModel):
         out.update(method.overrides)
         return out
 
-    def expand(self) -> list[JobPlan]:
-        """One plan per (env, method, seed), in a stable order."""
-        plans = []
+    def expand(self) -> list[RunSpec]:
+        """One ``casrl.RunSpec`` per (env, method, seed), in a stable order: the jobs' contract."""
+        runs = []
         for env in self.envs:
             for method in self.methods:
                 overrides = self.run_overrides(method)
                 for seed in self.seed_list:
-                    plans.append(
-                        JobPlan(
+                    runs.append(
+                        RunSpec(
                             env=env,
                             method=method.name,
                             seed=seed,
-                            run_spec={
-                                "env": env,
-                                "method": method.name,
-                                "seed": seed,
-                                "episodes": self.episodes,
-                                "preset": self.preset,
-                                "overrides": overrides,
-                                "device": self.resources.device,
-                                "threads": self.resources.threads,
-                            },
+                            episodes=self.episodes,
+                            preset=self.preset,
+                            overrides=overrides,
+                            device=self.resources.device,
+                            threads=self.resources.threads,
                         )
                     )
-        return plans
+        return runs
 
     def check_configs(self) -> None:
         """Builds each job's config once per (env, method) so a bad override fails at submission.
@@ -375,14 +371,6 @@ def placement_warning(spec: ExperimentSpec, served: set[str]) -> str | None:
     )
 
 
-@dataclass(frozen=True)
-class JobPlan:
-    env: str
-    method: str
-    seed: int
-    run_spec: dict[str, Any]
-
-
 class SpecError(ValueError):
     """A spec that parsed but cannot run; ``field`` names the offending part."""
 
@@ -400,21 +388,39 @@ def _short(exc: Exception) -> str:
 
 def _build_config(env: str, method: str, preset: str, overrides: dict[str, Any], episodes: int | None) -> Any:
     """The library's own config resolution (presets, method preset, overrides), as a job would."""
-    from casrl import RunSpec, resolve_config
+    from casrl import resolve_config
 
     return resolve_config(RunSpec(env=env, method=method, preset=preset, overrides=overrides, episodes=episodes))
 
 
-def grid_cells(env: str, grid: GridSpec) -> int | None:
+@lru_cache(maxsize=512)
+def _resolved_json(run_json: str) -> str:
+    from casrl import resolve_config
+
+    return json.dumps(resolve_config(RunSpec.model_validate_json(run_json)).model_dump(mode="json"), sort_keys=True)
+
+
+def resolved_config(run: RunSpec | dict[str, Any]) -> dict[str, Any]:
+    """The job's resolved ``casrl.Config`` as stored on its row (JSON-ready).
+
+    It does not depend on the seed, device or threads, so seeds share one resolution.
+    Raises ValueError for a RunSpec this library rejects.
+    """
+    spec = run if isinstance(run, RunSpec) else RunSpec.model_validate(run)
+    key = spec.model_copy(update={"seed": 0, "device": "cpu", "threads": None}).model_dump_json()
+    return json.loads(_resolved_json(key))
+
+
+def grid_cells(env: str, grid: EvalGrid) -> int | None:
     """How many cells ``grid`` has for ``env`` (None when the env's space is unknown here)."""
     if grid.mode != "grid":
         return grid.sample_episodes or 0
-    if isinstance(grid.size, dict):
-        return math.prod(grid.size.values())
-    n_axes = len(grid.axes) if grid.axes is not None else _space_size(env)
+    if isinstance(grid.grid_size, dict):
+        return math.prod(grid.grid_size.values())
+    n_axes = len(grid.grid_axes) if grid.grid_axes is not None else _space_size(env)
     if n_axes is None:
         return None
-    return grid.size**n_axes
+    return grid.grid_size**n_axes
 
 
 def _space_size(env: str) -> int | None:

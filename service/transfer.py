@@ -130,7 +130,7 @@ def _job_entry(job: Job) -> dict[str, Any]:
     config, key_now, error = _resolved(job)
     if entry["run_key"] is None:  # a job stored before run keys existed
         entry["run_key"] = key_now
-    entry["config"] = config
+    entry["config"] = job.config if job.config is not None else config
     # False: the library that exported no longer resolves this RunSpec to the configuration
     # the job was planned with, so ``config`` shows today's meaning of the RunSpec
     entry["config_matches_run_key"] = key_now is not None and key_now == entry["run_key"]
@@ -337,6 +337,8 @@ def _job_row(exp_id: str, j: dict[str, Any]) -> dict[str, Any]:
         "seed": int(j["seed"]),
         "run_spec": j["run_spec"],
         "run_key": j.get("run_key"),
+        # the configuration it was planned with; an export whose config is only today's reading is left out
+        "config": j.get("config") if j.get("config_matches_run_key", True) else None,
         "queue": j.get("queue") or "cpu",
         "timeout_s": int(j.get("timeout_s") or 7 * 24 * 3600),
         "status": status,

@@ -82,11 +82,12 @@ def run_job(job_id: str, attempt: int) -> dict[str, Any]:
     with db.read() as session:
         row = queries.get_job(session, job_id)
         run_spec = dict(row.run_spec) if row is not None else None
+        config = dict(row.config) if row is not None and row.config is not None else None
     if row is None:
         # never ack silently: a job id this database does not know is a misrouted delivery
         raise LookupError(f"job {job_id} is not in this worker's database {redact(settings.resolved_database_url)}")
     try:
-        planned = planned_episodes(build_run_spec(run_spec, settings))
+        planned = planned_episodes(build_run_spec(run_spec, settings), config)
     except Exception as exc:  # noqa: BLE001 - recorded as the job's failure once it is claimed
         plan_error = exc
     with db.write() as session:

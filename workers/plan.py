@@ -14,11 +14,16 @@ from typing import Any
 from service.store.records import EpisodeKey
 
 
-def planned_episodes(run_spec: Any) -> list[EpisodeKey]:
-    """The run's episodes in schedule order, as stored keys (cell '' when none)."""
+def planned_episodes(run_spec: Any, config: dict[str, Any] | None = None) -> list[EpisodeKey]:
+    """The run's episodes in schedule order, as stored keys (cell '' when none).
+
+    ``config`` is the resolved configuration the job row stores; an older row without
+    one has its RunSpec resolved here.
+    """
+    from casrl.config import Config
     from casrl.registry import method_class
     from casrl.run import build_schedule, resolve_config
 
-    cfg = resolve_config(run_spec)
+    cfg = Config.model_validate(config) if config is not None else resolve_config(run_spec)
     schedule = build_schedule(cfg, run_spec.env, run_spec.seed, method_class(run_spec.method).pretrains)
     return [(p.phase, int(p.index), "" if p.cell is None else str(p.cell)) for p in schedule]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import uuid
 from dataclasses import dataclass
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import and_, insert, or_, select, update
@@ -32,7 +32,8 @@ from sqlalchemy.orm import Session
 
 from service.queue import Delivery, physical_queue
 from service.settings import Settings
-from service.spec import ExperimentSpec
+from casrl.spec import RunSpec
+from service.spec import ExperimentSpec, resolved_config
 from service.store.events import append_event, append_events
 from service.store.fencing import Superseded, fence
 from service.store.models import ACTIVE_STATUSES, Experiment, Job
@@ -65,6 +66,36 @@ def job_id_for(experiment_id: str, env: str, method: str, seed: int) -> str:
     """Deterministic and path-safe: the same (experiment, env, method, seed) is one job."""
     digest = hashlib.sha256(f"{experiment_id}/{env}/{method}/{seed}".encode()).hexdigest()
     return "job_" + digest[:24]
+
+
+def job_row(
+    exp_id: str, run: RunSpec, queue: str, timeout: int, settings: Settings, now: datetime | None = None,
+    run_key: str | None = None,
+) -> dict[str, Any]:
+    """A new job's row: its contract (``RunSpec.model_dump()`` and the resolved config), queued."""
+    now = now or utcnow()
+    return {
+        "id": job_id_for(exp_id, run.env, run.method, run.seed),
+        "experiment_id": exp_id,
+        "key": f"{exp_id}/{run.env}/{run.method}/{run.seed}",
+        "env": run.env,
+        "method": run.method,
+        "seed": run.seed,
+        "run_spec": run.model_dump(mode="json"),
+        "config": resolved_config(run),
+        "run_key": run_key,
+        "queue": queue,
+        "timeout_s": int(timeout),
+        "status": "queued",
+        "attempt": 1,
+        "max_attempts": settings.max_attempts,
+        "lost_count": 0,
+        "episodes_done": 0,
+        "cancel_requested": False,
+        "enqueued_at": now,
+        "created_at": now,
+        "updated_at": now,
+    }
 
 
 def _delivery(job: Job) -> Delivery:
@@ -106,31 +137,7 @@ def create_experiment(
     session.flush()
     queue = physical_queue(spec.queue(), spec.priority)
     timeout = spec.resources.timeout_s or settings.job_timeout_s
-    rows = []
-    for plan in spec.expand():
-        jid = job_id_for(exp.id, plan.env, plan.method, plan.seed)
-        rows.append(
-            {
-                "id": jid,
-                "experiment_id": exp.id,
-                "key": f"{exp.id}/{plan.env}/{plan.method}/{plan.seed}",
-                "env": plan.env,
-                "method": plan.method,
-                "seed": plan.seed,
-                "run_spec": plan.run_spec,
-                "queue": queue,
-                "timeout_s": timeout,
-                "status": "queued",
-                "attempt": 1,
-                "max_attempts": settings.max_attempts,
-                "lost_count": 0,
-                "episodes_done": 0,
-                "cancel_requested": False,
-                "enqueued_at": now,
-                "created_at": now,
-                "updated_at": now,
-            }
-        )
+    rows = [job_row(exp.id, run, queue, timeout, settings, now) for run in spec.expand()]
     for start in range(0, len(rows), 1000):
         session.execute(insert(Job), rows[start : start + 1000])
     append_event(session, exp.id, "experiment.created", {"name": exp.name, "job_count": exp.job_count})

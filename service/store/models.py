@@ -73,7 +73,10 @@ class Job(Base):
     env: Mapped[str] = mapped_column(String(64))
     method: Mapped[str] = mapped_column(String(64))
     seed: Mapped[int] = mapped_column(BigInteger)
+    #: the job's contract: ``casrl.RunSpec.model_dump()`` ...
     run_spec: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    #: ... and the ``casrl.Config`` it resolved to when planned (NULL for older rows)
+    config: Mapped[dict[str, Any] | None] = mapped_column(JSONType, nullable=True)
     #: what the job computes, fixed when it is planned: sha256 of its RunSpec (less device and
     #: threads) and its resolved configuration (see service.identity); NULL for older rows
     run_key: Mapped[str | None] = mapped_column(String(64), nullable=True)

@@ -233,6 +233,8 @@ class JobState:
     current_episode: int | None
     error: str | None
     run_spec: dict[str, Any]
+    #: the resolved ``casrl.Config`` stored with the job (None for older rows)
+    config: dict[str, Any] | None = None
 
 
 def job_states(session: Session, experiment_id: str) -> list[JobState]:
@@ -240,13 +242,14 @@ def job_states(session: Session, experiment_id: str) -> list[JobState]:
     rows = session.execute(
         select(
             Job.id, Job.env, Job.method, Job.seed, Job.status, Job.attempt, Job.episodes_done, Job.episodes_total,
-            Job.current_phase, Job.current_episode, Job.error, Job.run_spec,
+            Job.current_phase, Job.current_episode, Job.error, Job.run_spec, Job.config,
         )
         .where(Job.experiment_id == experiment_id)
         .order_by(Job.env, Job.method, Job.seed)
     ).all()
     return [
-        JobState(r[0], r[1], r[2], int(r[3]), r[4], int(r[5]), int(r[6] or 0), r[7], r[8], r[9], r[10], dict(r[11] or {}))
+        JobState(r[0], r[1], r[2], int(r[3]), r[4], int(r[5]), int(r[6] or 0), r[7], r[8], r[9], r[10], dict(r[11] or {}),
+                 None if r[12] is None else dict(r[12]))
         for r in rows
     ]
 

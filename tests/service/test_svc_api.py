@@ -46,6 +46,22 @@ def test_submit_stores_and_enqueues(client: TestClient, api_settings: Settings) 
     assert rq_job.timeout == api_settings.job_timeout_s and rq_job.args == [body["jobs"][0]["id"], 1]
 
 
+def test_the_job_row_carries_the_run_contract(client: TestClient, api_settings: Settings) -> None:
+    """``run_spec`` is ``casrl.RunSpec.model_dump()`` and ``config`` the resolved ``casrl.Config``."""
+    from casrl import RunSpec, resolve_config
+    from service.store.db import Database
+    from service.store.models import Job
+
+    r = client.post("/experiments", json={**SPEC, "seeds": 1, "overrides": {"cem.population": 30}}, headers=AUTH)
+    job_id = r.json()["jobs"][0]["id"]
+    db = Database.from_url(api_settings.resolved_database_url)
+    with db.read() as s:
+        job = s.get(Job, job_id)
+        run = RunSpec.model_validate(job.run_spec)
+        assert job.run_spec == run.model_dump(mode="json")
+        assert job.config == resolve_config(run).model_dump(mode="json") and job.config["cem"]["population"] == 30
+
+
 def test_idempotency_key_returns_the_same_experiment(client: TestClient, api_settings: Settings) -> None:
     h = {**AUTH, "Idempotency-Key": "abc-123"}
     first = client.post("/experiments", json=SPEC, headers=h)

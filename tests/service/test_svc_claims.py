@@ -193,7 +193,6 @@ def test_regions_by_hand(database: Database, settings: Settings) -> None:
 def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods: set[str]) -> None:
     from casrl.registry import disturbance_space
     from casrl.run import resolve_config
-    from casrl.spec import RunSpec
 
     from service.spec import load_spec_file
     from svc_helpers import ROOT
@@ -203,7 +202,7 @@ def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods:
     assert len(spec.seed_list) >= seeds and {m.name for m in spec.methods} == methods
     budgets = {}
     for plan in spec.expand():
-        cfg = resolve_config(RunSpec(**plan.run_spec))
+        cfg = resolve_config(plan)
         budgets[plan.method] = cfg.adapt_episodes
         space = disturbance_space(plan.env)
         cells = space.grid(cfg.eval.grid_size, cfg.eval.grid_axes)

@@ -8,6 +8,9 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
+from casrl import RunSpec
+from casrl.config import EvalConfig
+
 from service.spec import MAX_JOBS, ExperimentSpec, SpecError, load_spec_file
 from service.store.jobs import job_id_for
 
@@ -28,7 +31,8 @@ def test_expands_env_method_seed_in_a_stable_order() -> None:
     s = spec(seeds=[3, 1], methods=[{"name": "casrl", "overrides": {"cem.population": 20}}], overrides={"cem.iterations": 1})
     plans = s.expand()
     assert [(p.env, p.method, p.seed) for p in plans] == [("cartpole", "casrl", 3), ("cartpole", "casrl", 1)]
-    assert plans[0].run_spec["overrides"] == {"cem.iterations": 1, "cem.population": 20}
+    assert all(isinstance(p, RunSpec) for p in plans)  # the library's contract, not a copy of it
+    assert plans[0].overrides == {"cem.iterations": 1, "cem.population": 20}
     assert s.job_count == 2 and s.expand() == plans
 
 
@@ -73,6 +77,17 @@ def test_bad_specs_name_their_field(change: dict, field: str) -> None:
     with pytest.raises(ValidationError) as info:
         spec(**change)
     assert any(f == field or f.startswith(field + ".") for f in fields(info.value)), fields(info.value)
+
+
+def test_the_grid_is_the_librarys_eval_config() -> None:
+    """``size``/``axes`` (the spec's names) and ``grid_size``/``grid_axes`` (the library's) both validate."""
+    a = spec(grid={"size": {"l": 3}, "axes": ["l"], "episodes_per_cell": 2})
+    b = spec(grid={"grid_size": {"l": 3}, "grid_axes": ["l"], "episodes_per_cell": 2})
+    assert isinstance(a.grid, EvalConfig) and a.grid == b.grid and a.spec_hash() == b.spec_hash()
+    assert a.model_dump()["grid"]["size"] == {"l": 3}  # stored under the spec's names
+    run = a.expand()[0]
+    assert run.overrides == {"eval.mode": "grid", "eval.grid_size": {"l": 3}, "eval.episodes_per_cell": 2, "eval.grid_axes": ["l"]}
+    assert "eval.sample_episodes" not in run.overrides  # left out: the preset's
 
 
 def test_job_limit() -> None:
