@@ -65,6 +65,9 @@ class ANPConfig(_Strict):
     extra_targets: int = Field(50, ge=0)
     replay_episodes: int = Field(100, ge=1)
     prioritized: bool = True
+    replay_pretrain: bool = Field(
+        False, description="the T_pre episodes join g's replay at the start of adaptation (the paper's R starts empty)"
+    )
     sample_noise: bool = Field(True, description="sample g's aleatoric noise in rollouts (else use its mean)")
     pretrain_updates: int = Field(200, ge=0, description="updates on T_pre data so g starts near zero residual")
 

@@ -188,6 +188,11 @@ class CASRL(ModelBasedMethod):
             # g_0: learn "no residual" on T_pre so the untrained ANP does not inject noise
             eps = [self._cache_xy(e) for e in self.pretrain_data.episodes]
             self.train_g(eps, self.cfg.anp.pretrain_updates)
+            if self.cfg.anp.replay_pretrain:
+                # g keeps seeing where the residual is ~0 (e.g. balancing at nominal parameters),
+                # where the early adaptive episodes have no data and g would otherwise extrapolate
+                for e in eps:
+                    self.replay.add(e)
 
     @torch.no_grad()
     def prediction_errors(self, episode: Episode) -> tuple[float, float]:
