@@ -41,14 +41,14 @@ import uvicorn  # noqa: E402
 
 from casrl.registry import disturbance_space  # noqa: E402
 from casrl.sinks import METRIC_NAMES  # noqa: E402
-from service.app import create_app  # noqa: E402
-from service.metric_cache import MetricCache  # noqa: E402
-from service.settings import Settings  # noqa: E402
-from service.spec import ExperimentSpec  # noqa: E402
-from service.store import jobs as transitions  # noqa: E402
-from service.store import queries  # noqa: E402
-from service.store.db import Database, get_engine, migrate  # noqa: E402
-from service.store.records import write_records  # noqa: E402
+from service.api.app import create_app  # noqa: E402
+from service.results.cache import MetricCache  # noqa: E402
+from service.core.settings import Settings  # noqa: E402
+from service.experiments.spec import ExperimentSpec  # noqa: E402
+from service.core import jobs as transitions  # noqa: E402
+from service.core import queries  # noqa: E402
+from service.core.db import Database, get_engine, migrate  # noqa: E402
+from service.core.records import write_records  # noqa: E402
 
 TARGET_P95_MS = 100.0
 METHODS = ["casrl", "pets", "maml", "pcpo"]

@@ -75,7 +75,12 @@ def test_learns_gp_regression():
         opt.step()
     trained = _heldout_nll(model, x_eval, y_eval, n_ctx=20)
 
-    print(f"held-out NLL: untrained {untrained:.3f}, trained {trained:.3f}, threshold {threshold}")
+    # the best context-free predictor of this form: one Gaussian fitted to all held-out targets
+    targets = y_eval[:, 20:]
+    context_free = float(-torch.distributions.Normal(targets.mean(), targets.std()).log_prob(targets).mean())
+
+    print(f"held-out NLL: untrained {untrained:.3f}, context-free {context_free:.3f}, trained {trained:.3f}, threshold {threshold}")
+    assert context_free > threshold + 0.5  # the threshold cannot be met without using the context
     assert untrained > threshold + 0.5
     assert trained < threshold
 

@@ -14,8 +14,8 @@ import threading
 import time
 from typing import Any
 
-from service.store import jobs as transitions
-from service.store.db import Database
+from service.core import jobs as transitions
+from service.core.db import Database
 from workers import signals
 
 log = logging.getLogger(__name__)

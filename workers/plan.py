@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from service.store.records import EpisodeKey
+from service.core.records import EpisodeKey
 
 
 def planned_episodes(run_spec: Any, config: dict[str, Any] | None = None) -> list[EpisodeKey]:

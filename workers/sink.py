@@ -18,8 +18,8 @@ from typing import Any
 
 from sqlalchemy.exc import OperationalError
 
-from service.store.db import Database
-from service.store.records import write_records
+from service.core.db import Database
+from service.core.records import write_records
 
 log = logging.getLogger(__name__)
 

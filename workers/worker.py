@@ -10,7 +10,7 @@
   orphan that goes on running a job nobody supervises.
 * No database handle crosses the fork: the parent's databases are fork-safe (no pool,
   every session under ``FORK_LOCK``) and the fork takes that lock.
-* The worker serves its store's namespace only (``service.store.identity``), and
+* The worker serves its store's namespace only (``service.core.identity``), and
   refuses to start when its settings cannot be the deployment's: an artifact root
   other than the one the database records, or a database that no deployment on this
   Redis uses while another one does.
@@ -38,8 +38,8 @@ from redis.exceptions import RedisError
 from rq import Worker
 from rq.serializers import JSONSerializer
 
-from service.presence import Beacon
-from service.queue import (
+from service.core.presence import Beacon
+from service.core.queue import (
     announce,
     backoff,
     connect,
@@ -49,12 +49,12 @@ from service.queue import (
     withdraw,
     worker_queues,
 )
-from service.settings import Settings
-from service.store import db as dbmod
-from service.store.db import Database, migrate
-from service.store.identity import ForeignStore, Identity, adopt_artifact_root, check_artifact_root, redact
+from service.core.settings import Settings
+from service.core import db as dbmod
+from service.core.db import Database, migrate
+from service.core.identity import ForeignStore, Identity, adopt_artifact_root, check_artifact_root, redact
 from workers import signals
-from workers.reaper import ReaperThread
+from service.core.reaper import ReaperThread
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ def check_deployment(redis: Redis, ident: Identity, db: Database, database_url: 
     """
     from sqlalchemy import func, select
 
-    from service.store.models import Job
+    from service.core.models import Job
 
     known = deployments(redis)
     if not known or ident.namespace in known:
@@ -190,7 +190,7 @@ def start_worker(
     presence.start()
     thread = None
     if reaper:
-        from service.queue import JobQueue
+        from service.core.queue import JobQueue
 
         thread = ReaperThread(settings, db, JobQueue(connect(settings.redis_url, socket_timeout=10.0), settings,
                                                      ident.namespace))

@@ -22,12 +22,12 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from service.context import ServiceContext
-from service.routes import dashboard, events, experiments, health, jobs, results
-from service.routes.experiments import SpecRejected
-from service.schemas import ErrorOut
-from service.settings import Settings, get_settings
-from service.store.db import migrate
+from service.api.context import ServiceContext
+from service.api.routes import dashboard, events, experiments, health, jobs, results
+from service.api.routes.experiments import SpecRejected
+from service.api.schemas import ErrorOut
+from service.core.settings import Settings, get_settings
+from service.core.db import migrate
 
 log = logging.getLogger("casrl.service")
 
@@ -58,9 +58,9 @@ def _message(errors: list[dict]) -> str:
 
 def _announce(ctx: ServiceContext) -> Any:
     """Records this deployment's artifact root, prints its identity and announces it in Redis."""
-    from service.presence import Beacon
-    from service.queue import register_deployment
-    from service.store.identity import adopt_artifact_root, redact
+    from service.core.presence import Beacon
+    from service.core.queue import register_deployment
+    from service.core.identity import adopt_artifact_root, redact
 
     settings = ctx.settings
     ident = adopt_artifact_root(ctx.db, settings.resolved_artifact_url)
@@ -86,7 +86,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
             log.warning("no API key configured (CASRL_API_KEYS): writes are open, serving on 127.0.0.1 only")
         thread = None
         if reaper if reaper is not None else settings.api_reaper:
-            from workers.reaper import ReaperThread
+            from service.core.reaper import ReaperThread
 
             thread = ReaperThread(settings, ctx.db, ctx.queue)
             thread.start()

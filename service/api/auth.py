@@ -1,7 +1,7 @@
 """API keys for every write: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``.
 
 With no key configured the service is a single-user local tool: writes are open, and
-the server refuses to bind anything but 127.0.0.1 (see ``service.server``).
+the server refuses to bind anything but 127.0.0.1 (see ``service.api.server``).
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
-from service.queue import JobQueue
-from service.settings import Settings
-from service.store.artifacts import ArtifactStore, open_store
-from service.store.db import Database
+from service.core.queue import JobQueue
+from service.core.settings import Settings
+from service.core.artifacts import ArtifactStore, open_store
+from service.core.db import Database
 
 
 @dataclass

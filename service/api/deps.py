@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from service.context import ServiceContext
+from service.api.context import ServiceContext
 
 EXPERIMENT_ID = r"^exp_[0-9a-f]{16}$"
 JOB_ID = r"^job_[0-9a-f]{24}$"

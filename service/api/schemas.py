@@ -7,8 +7,8 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
-from service.store.models import Experiment, Job, Metric
-from service.store.queries import Progress
+from service.core.models import Experiment, Job, Metric
+from service.core.queries import Progress
 
 
 class Counts(BaseModel):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import ipaddress
 import logging
 
-from service.settings import Settings
+from service.core.settings import Settings
 
 log = logging.getLogger("casrl.service")
 
@@ -34,7 +34,7 @@ def effective_host(settings: Settings, host: str | None = None) -> str:
 def serve(settings: Settings, host: str | None = None, port: int | None = None, log_level: str = "info") -> None:
     import uvicorn
 
-    from service.app import create_app
+    from service.api.app import create_app
 
     bind = effective_host(settings, host)
     if not settings.auth_enabled:

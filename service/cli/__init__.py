@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from service.settings import Settings
+from service.core.settings import Settings
 
 app = typer.Typer(help="casrl: Context-Aware Safe RL, as a library and an experiment service", add_completion=False, no_args_is_help=True)
 console = Console(stderr=True)
@@ -44,7 +44,7 @@ def serve(
     port: Annotated[int | None, typer.Option(help="port")] = None,
 ) -> None:
     """Run the HTTP API (uvicorn)."""
-    from service.server import serve as run_server
+    from service.api.server import serve as run_server
 
     _logging()
     run_server(_settings(), host, port)
@@ -60,7 +60,7 @@ def worker(
     max_jobs: Annotated[int | None, typer.Option(help="exit after this many jobs")] = None,
 ) -> None:
     """Run an RQ worker for casrl jobs."""
-    from service.store.identity import ForeignStore
+    from service.core.identity import ForeignStore
     from workers.worker import start_worker
 
     _logging()
@@ -74,7 +74,7 @@ def worker(
 
 
 def _client(api_url: str | None, api_key: str | None) -> Any:
-    from service.client import ApiClient
+    from service.cli.client import ApiClient
 
     settings = Settings()
     return ApiClient(api_url or settings.api_url, api_key or settings.api_key)
@@ -127,7 +127,7 @@ def wait_for(client: Any, experiment_id: str, poll: float = 0.5, timeout: float 
     """
     import httpx
 
-    from service.sse_client import follow
+    from service.cli.sse_client import follow
 
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"), TimeElapsedColumn())
     bars: dict[tuple[str, str], Any] = {}
@@ -179,8 +179,8 @@ def submit(
     import yaml
     from pydantic import ValidationError
 
-    from service.client import ApiError
-    from service.spec import load_spec_file
+    from service.cli.client import ApiError
+    from service.experiments.spec import load_spec_file
 
     try:
         load_spec_file(spec)  # fail fast, before the network
@@ -260,7 +260,7 @@ def _experiment_ref(ref: str) -> str:
     """An experiment id, or an export folder (its manifest names the experiment)."""
     path = Path(ref)
     if path.is_dir():
-        from service.transfer import ExportError, read_manifest
+        from service.results.transfer import ExportError, read_manifest
 
         try:
             return str(read_manifest(path)["experiment"]["id"])
@@ -278,9 +278,9 @@ def _store_client(database_url: str | None) -> Any:
     """
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
-    from service.client import ApiClient
-    from service.store.db import Database, migrate
+    from service.api.app import create_app
+    from service.cli.client import ApiClient
+    from service.core.db import Database, migrate
 
     settings = _settings(database_url=database_url, api_reaper=False)
     migrate(Database.from_url(settings.resolved_database_url).engine)
@@ -300,7 +300,7 @@ def report(
     database_url: Annotated[str | None, typer.Option(help="with --store: this database instead of DATABASE_URL")] = None,
 ) -> None:
     """Save an experiment's figures (curves, heatmaps, model error), its summary and its claims table in a folder."""
-    from service.client import ApiError
+    from service.cli.client import ApiError
 
     experiment_id = _experiment_ref(experiment)
     client = _store_client(database_url) if store else _client(api_url, api_key)
@@ -327,7 +327,7 @@ REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
 def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) -> list[Path]:
     """Fetches each figure in each format, the summary, curves and claims as JSON and the claims
     table as markdown; returns the files written."""
-    from service.client import ApiError
+    from service.cli.client import ApiError
 
     out.mkdir(parents=True, exist_ok=True)
     client.experiment(experiment_id)  # a clear 404 before anything is written
@@ -358,8 +358,8 @@ def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) 
 
 def _store(database_url: str | None, artifact_url: str | None) -> tuple[Any, Any]:
     """The database (migrated) and the artifact store the settings name, or the ones given."""
-    from service.store.artifacts import open_store
-    from service.store.db import Database, migrate
+    from service.core.artifacts import open_store
+    from service.core.db import Database, migrate
 
     settings = _settings(database_url=database_url, artifact_url=artifact_url)
     db = Database.from_url(settings.resolved_database_url)
@@ -376,7 +376,7 @@ def export_cmd(
     artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
 ) -> None:
     """Write everything an experiment's figures and claims are computed from into a folder (reads the store)."""
-    from service.transfer import export_experiment
+    from service.results.transfer import export_experiment
 
     db, artifacts = _store(database_url, artifact_url)
     try:
@@ -397,7 +397,7 @@ def import_cmd(
     artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
 ) -> None:
     """Load an export into the store (SQLite or PostgreSQL); importing again changes nothing."""
-    from service.transfer import ExportError, import_export
+    from service.results.transfer import ExportError, import_export
 
     db, artifacts = _store(database_url, artifact_url)
     try:
@@ -427,7 +427,7 @@ def up(
     ] = None,
 ) -> None:
     """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
-    from service.stack import up as run_stack
+    from service.cli.stack import up as run_stack
 
     _logging()
     then = None
@@ -441,7 +441,7 @@ def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
     """``casrl up --submit``: the one-line demo from a fresh clone."""
     import yaml
 
-    from service.client import ApiClient
+    from service.cli.client import ApiClient
 
     client = ApiClient(api_url, Settings().api_key)
     exp = client.submit(yaml.safe_load(spec.read_text()))
@@ -469,6 +469,3 @@ def main(argv: list[str] | None = None) -> None:
         _mount_library_commands()
     app(args=args, prog_name="casrl")
 
-
-if __name__ == "__main__":
-    main()

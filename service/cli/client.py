@@ -62,6 +62,26 @@ class ApiClient:
     def job(self, job_id: str) -> dict[str, Any]:
         return self._json(self.http.get(f"/jobs/{job_id}"))
 
+    def result(self, experiment_id: str, endpoint: str, **params: Any) -> Any:
+        """One results endpoint as JSON: ``summary``, ``curves``, ``heatmap``, ``model-error``, ``claims``."""
+        return self._json(self.http.get(f"/experiments/{experiment_id}/{endpoint}", params=params))
+
+    def result_text(self, experiment_id: str, endpoint: str, **params: Any) -> str:
+        """A text rendering of a result (``claims.md``)."""
+        response = self.http.get(f"/experiments/{experiment_id}/{endpoint}", params=params)
+        if response.status_code >= 400:
+            self._json(response)  # raises ApiError with the server's message
+        return response.text
+
+    def figure(self, experiment_id: str, endpoint: str, fmt: str, **params: Any) -> bytes | str:
+        """A figure's bytes, or the server's reason (a str) when it does not exist for this experiment (422)."""
+        response = self.http.get(f"/experiments/{experiment_id}/{endpoint}.{fmt}", params=params, timeout=120)
+        if response.status_code == 422:  # e.g. no grid
+            return str(response.json().get("detail"))
+        if response.status_code >= 400:
+            self._json(response)
+        return response.content
+
     def health(self) -> dict[str, Any]:
         response = self.http.get("/health")
         return response.json()

@@ -1,9 +1,7 @@
-"""The durable store: metadata in SQL (SQLite or PostgreSQL), artifacts behind fsspec.
+"""The service core: what the API, the experiments, the results and the workers share.
 
-Shared by the API and the workers; the library knows nothing about it.
+Settings, the database (models, migrations, the job state machine, fencing, events,
+stored records and read queries), the artifact root, the Redis queue and presence, the
+reaper, and the job's contract (``contract``: a ``casrl.RunSpec``, its resolved config
+and run key).  It imports only ``casrl``; nothing here knows the HTTP API or the CLI.
 """
-
-from service.store.artifacts import ArtifactStore, open_store
-from service.store.db import Database, get_engine, make_engine, migrate
-
-__all__ = ["ArtifactStore", "Database", "get_engine", "make_engine", "migrate", "open_store"]

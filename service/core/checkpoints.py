@@ -11,8 +11,8 @@ import logging
 import re
 from collections.abc import Callable, Iterator, Sequence
 
-from service.store.artifacts import ArtifactStore, safe_component
-from service.store.fencing import Superseded
+from service.core.artifacts import ArtifactStore, safe_component
+from service.core.fencing import Superseded
 
 log = logging.getLogger(__name__)
 

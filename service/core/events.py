@@ -15,8 +15,8 @@ from typing import Any
 from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
-from service.store.models import Event, Experiment
-from service.store.types import utcnow
+from service.core.models import Event, Experiment
+from service.core.types import utcnow
 
 
 def append_events(

@@ -11,7 +11,7 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.store.models import Job
+from service.core.models import Job
 
 
 class Superseded(Exception):

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from sqlalchemy import select, update
 from sqlalchemy.engine import make_url
 
-from service.store.db import Database
-from service.store.models import StoreIdentity
+from service.core.db import Database
+from service.core.models import StoreIdentity
 
 log = logging.getLogger(__name__)
 

@@ -22,27 +22,22 @@ schedule plans is stored (``Incomplete`` otherwise), and its summary and
 from __future__ import annotations
 
 import hashlib
-import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, insert, or_, select, update
+from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
 
-from service.queue import Delivery, physical_queue
-from service.settings import Settings
+from service.core.queue import Delivery
+from service.core.settings import Settings
 from casrl.spec import RunSpec
-from service.spec import ExperimentSpec, resolved_config
-from service.store.events import append_event, append_events
-from service.store.fencing import Superseded, fence
-from service.store.models import ACTIVE_STATUSES, Experiment, Job
-from service.store.records import EpisodeKey, stored_episode_keys, stored_summary
-from service.store.types import utcnow
-
-
-class IdempotencyConflict(Exception):
-    """The Idempotency-Key was used before with a different spec."""
+from service.core.contract import resolved_config
+from service.core.events import append_event, append_events
+from service.core.fencing import fence
+from service.core.models import ACTIVE_STATUSES, Job
+from service.core.records import EpisodeKey, stored_episode_keys, stored_summary
+from service.core.types import utcnow
 
 
 class InvalidTransition(Exception):
@@ -56,10 +51,6 @@ class Incomplete(Exception):
         super().__init__(f"{len(missing)} of {planned} planned episodes are not stored (first: {missing[:3]})")
         self.missing = missing
         self.planned = planned
-
-
-def new_experiment_id() -> str:
-    return "exp_" + uuid.uuid4().hex[:16]
 
 
 def job_id_for(experiment_id: str, env: str, method: str, seed: int) -> str:
@@ -101,48 +92,6 @@ def job_row(
 def _delivery(job: Job) -> Delivery:
     return Delivery(job_id=job.id, attempt=job.attempt, queue=job.queue, timeout_s=job.timeout_s)
 
-
-@dataclass
-class Created:
-    experiment: Experiment
-    created: bool
-    deliveries: list[Delivery]
-
-
-def create_experiment(
-    session: Session, spec: ExperimentSpec, settings: Settings, idempotency_key: str | None = None
-) -> Created:
-    """Stores the experiment and its jobs; an existing Idempotency-Key returns the original."""
-    spec_hash = spec.spec_hash()
-    if idempotency_key is not None:
-        existing = session.scalars(select(Experiment).where(Experiment.idempotency_key == idempotency_key)).first()
-        if existing is not None:
-            if existing.spec_hash != spec_hash:
-                raise IdempotencyConflict(idempotency_key)
-            return Created(existing, False, [])
-
-    now = utcnow()
-    exp = Experiment(
-        id=new_experiment_id(),
-        name=spec.name,
-        spec=spec.model_dump(mode="json"),
-        spec_hash=spec_hash,
-        idempotency_key=idempotency_key,
-        priority=spec.priority,
-        job_count=spec.job_count,
-        event_seq=0,
-        created_at=now,
-    )
-    session.add(exp)
-    session.flush()
-    queue = physical_queue(spec.queue(), spec.priority)
-    timeout = spec.resources.timeout_s or settings.job_timeout_s
-    rows = [job_row(exp.id, run, queue, timeout, settings, now) for run in spec.expand()]
-    for start in range(0, len(rows), 1000):
-        session.execute(insert(Job), rows[start : start + 1000])
-    append_event(session, exp.id, "experiment.created", {"name": exp.name, "job_count": exp.job_count})
-    deliveries = [Delivery(r["id"], 1, queue, int(timeout)) for r in rows]
-    return Created(exp, True, deliveries)
 
 
 def _status_event(session: Session, job: Job | Any, status: str, **extra: Any) -> None:

@@ -28,7 +28,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-from service.store.types import JSONType, UTCDateTime, utcnow
+from service.core.types import JSONType, UTCDateTime, utcnow
 
 #: an autoincrementing 64-bit key on PostgreSQL; SQLite only autoincrements INTEGER keys
 BigId = BigInteger().with_variant(Integer(), "sqlite")

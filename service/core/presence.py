@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 from redis.exceptions import RedisError
 
-from service.queue import PRESENCE_TTL_S
+from service.core.queue import PRESENCE_TTL_S
 
 log = logging.getLogger(__name__)
 

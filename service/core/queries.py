@@ -14,7 +14,7 @@ from typing import Any
 from sqlalchemy import Float, case, cast, func, select
 from sqlalchemy.orm import Session
 
-from service.store.models import JOB_STATUSES, TERMINAL_STATUSES, Episode, Experiment, Job, Metric
+from service.core.models import JOB_STATUSES, TERMINAL_STATUSES, Episode, Experiment, Job, Metric
 
 
 # ----------------------------------------------------------------------------- experiments

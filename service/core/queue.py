@@ -12,7 +12,7 @@ Each execution gets its own RQ id (``<job>-a<attempt>``), so a re-enqueued job n
 collides with the stale entry a dead worker left in RQ's registries.
 
 Queue names and this module's own keys carry the store's namespace
-(``service.store.identity``): ``casrl-<id>:cpu``.  Two deployments can share a Redis.
+(``service.core.identity``): ``casrl-<id>:cpu``.  Two deployments can share a Redis.
 
 Connections retry with exponential backoff (redis-py's ``Retry``), so a Redis restart
 is a pause, not a crash.  Workers announce themselves with a key that expires
@@ -37,7 +37,7 @@ from rq.job import Job as RQJob
 from rq.job import JobStatus
 from rq.serializers import JSONSerializer
 
-from service.settings import Settings
+from service.core.settings import Settings
 
 JOB_FUNC = "workers.job.run_job"
 PRIORITIES = ("high", "normal", "low")
@@ -113,8 +113,8 @@ class JobQueue:
     def from_settings(cls, settings: Settings, namespace: str | None = None) -> JobQueue:
         """``namespace`` defaults to the identity of the database ``settings`` name."""
         if namespace is None:
-            from service.store.db import Database
-            from service.store.identity import load_identity
+            from service.core.db import Database
+            from service.core.identity import load_identity
 
             namespace = load_identity(Database.from_url(settings.resolved_database_url)).namespace
         return cls(connect(settings.redis_url, socket_timeout=10.0), settings, namespace)

@@ -19,10 +19,10 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from service.queue import Delivery, JobQueue
-from service.settings import Settings
-from service.store import jobs as transitions
-from service.store.db import Database
+from service.core.queue import Delivery, JobQueue
+from service.core.settings import Settings
+from service.core import jobs as transitions
+from service.core.db import Database
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ resumed after a crash re-runs the episode that was in flight) write nothing twic
 SQLite and PostgreSQL alike.  The metric rows, the episode row, the job's progress and
 the event announcing them commit together, so a reader never sees one without the other.
 
-With ``attempt`` the batch is fenced (``service.store.fencing``): a stale execution's
+With ``attempt`` the batch is fenced (``service.core.fencing``): a stale execution's
 rows are refused.  ``jobs.episodes_done`` is recounted from the stored episode rows in
 the same transaction, so it never lags what is stored.
 """
@@ -19,9 +19,9 @@ from typing import Any
 from sqlalchemy import Table, func, select, update
 from sqlalchemy.orm import Session
 
-from service.store.events import append_event
-from service.store.fencing import fence
-from service.store.models import PHASES, Episode, Job, Metric
+from service.core.events import append_event
+from service.core.fencing import fence
+from service.core.models import PHASES, Episode, Job, Metric
 
 #: (phase, episode, cell) with cell '' when the record has none: one stored episode
 EpisodeKey = tuple[str, int, str]

@@ -28,36 +28,27 @@ change that changes a job's configuration changes its key, so that job runs agai
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any
 
 from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.orm import Session
 
 from casrl.spec import RunSpec
-from service.queue import Delivery, physical_queue
-from service.settings import Settings
-from service.spec import ExperimentSpec, resolved_config
-from service.store import jobs as transitions
-from service.store.events import append_event, append_events
-from service.store.models import Episode, Experiment, Job, Metric
-from service.store.types import utcnow
+from service.core.queue import Delivery, physical_queue
+from service.core.settings import Settings
+from service.core.contract import resolved_config, run_key
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as transitions
+from service.core.events import append_event, append_events
+from service.core.models import Episode, Experiment, Job, Metric
+from service.core.types import utcnow
 
 _CHUNK = 500
 
 
 # ----------------------------------------------------------------------------- identity
-def run_key(run_spec: RunSpec | dict[str, Any]) -> str:
-    """The job's identity: sha256 of its RunSpec (less device, threads) and resolved config."""
-    run = run_spec if isinstance(run_spec, RunSpec) else RunSpec.model_validate(run_spec)
-    spec = run.model_dump(exclude={"device", "threads"})
-    text = json.dumps({"spec": spec, "config": resolved_config(run)}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
 def keyed_plans(spec: ExperimentSpec) -> list[tuple[RunSpec, str]]:
     return [(run, run_key(run)) for run in spec.expand()]
 
@@ -78,13 +69,13 @@ def submit(session: Session, spec: ExperimentSpec, settings: Settings, idempoten
     if idempotency_key is not None:
         seen = session.scalar(select(Experiment.id).where(Experiment.idempotency_key == idempotency_key))
         if seen is not None:  # the original (or a 409): the store's own rule
-            created = transitions.create_experiment(session, spec, settings, idempotency_key)
+            created = create_experiment(session, spec, settings, idempotency_key)
             return Outcome(created.experiment, False, [])
     keyed = keyed_plans(spec)
     home = find_home(session, spec.name, [k for _, k in keyed])
     if home is not None:
         return top_up(session, home, spec, keyed, settings)
-    created = transitions.create_experiment(session, spec, settings, idempotency_key)
+    created = create_experiment(session, spec, settings, idempotency_key)
     exp = created.experiment
     ids = {(p.env, p.method, p.seed): transitions.job_id_for(exp.id, p.env, p.method, p.seed) for p, _ in keyed}
     session.execute(update(Job), [{"id": ids[(p.env, p.method, p.seed)], "run_key": k} for p, k in keyed])

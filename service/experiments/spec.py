@@ -11,7 +11,6 @@ import hashlib
 import json
 import math
 import re
-from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -315,8 +314,8 @@ class ExperimentSpec(BaseModel):
                 self._check_size(env, i, method, cfg)
 
     def _check_size(self, env: str, i: int, method: MethodSpec, cfg: Any) -> None:
-        """Refuses a job whose estimated memory exceeds one job's budget (``service.bounds``)."""
-        from service import bounds
+        """Refuses a job whose estimated memory exceeds one job's budget (``service.core.bounds``)."""
+        from service.core import bounds
 
         try:
             from casrl.registry import make_task
@@ -391,24 +390,6 @@ def _build_config(env: str, method: str, preset: str, overrides: dict[str, Any],
     from casrl import resolve_config
 
     return resolve_config(RunSpec(env=env, method=method, preset=preset, overrides=overrides, episodes=episodes))
-
-
-@lru_cache(maxsize=512)
-def _resolved_json(run_json: str) -> str:
-    from casrl import resolve_config
-
-    return json.dumps(resolve_config(RunSpec.model_validate_json(run_json)).model_dump(mode="json"), sort_keys=True)
-
-
-def resolved_config(run: RunSpec | dict[str, Any]) -> dict[str, Any]:
-    """The job's resolved ``casrl.Config`` as stored on its row (JSON-ready).
-
-    It does not depend on the seed, device or threads, so seeds share one resolution.
-    Raises ValueError for a RunSpec this library rejects.
-    """
-    spec = run if isinstance(run, RunSpec) else RunSpec.model_validate(run)
-    key = spec.model_copy(update={"seed": 0, "device": "cpu", "threads": None}).model_dump_json()
-    return json.loads(_resolved_json(key))
 
 
 def grid_cells(env: str, grid: EvalGrid) -> int | None:

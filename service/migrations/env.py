@@ -1,4 +1,4 @@
-"""Alembic environment: runs on the connection handed in by ``service.store.db.migrate``.
+"""Alembic environment: runs on the connection handed in by ``service.core.db.migrate``.
 
 There is no alembic.ini: the service migrates itself at start-up, so the URL always
 comes from the service's settings, never from a second config file that could disagree.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from alembic import context
 
-from service.store.models import Base
+from service.core.models import Base
 
 config = context.config
 target_metadata = Base.metadata
@@ -19,7 +19,7 @@ def run_migrations_online() -> None:
     if connection is None:
         from sqlalchemy import create_engine
 
-        from service.settings import get_settings
+        from service.core.settings import get_settings
 
         engine = create_engine(get_settings().resolved_database_url)
         with engine.begin() as conn:

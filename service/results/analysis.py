@@ -17,7 +17,7 @@ Definitions (also in ``docs/service.md``):
   episodes: the safety cost of adapting, which CASRL aims to keep low.
 * **eval return / violation rate**: per seed, the mean over its evaluation episodes.
 
-All spreads are across seeds (see :mod:`service.aggregate`).
+All spreads are across seeds (see :mod:`service.results.aggregate`).
 """
 
 from __future__ import annotations
@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service.aggregate import CI_KIND, band, cell_means, complete_through, row_means, seed_matrix, spread, tolist, window_size
-from service.metric_cache import ColumnView, MetricCache, Snapshot
-from service.store import queries
-from service.store.models import JOB_STATUSES, PHASES
-from service.store.queries import JobState
+from service.results.aggregate import CI_KIND, band, cell_means, complete_through, row_means, seed_matrix, spread, tolist, window_size
+from service.results.cache import ColumnView, MetricCache, Snapshot
+from service.core import queries
+from service.core.models import JOB_STATUSES, PHASES
+from service.core.queries import JobState
 
 INCLUDE = ("all", "finished")
 MODEL_ERRORS = ("mse_safe", "mse_unsafe")
@@ -58,7 +58,7 @@ def job_config(job: JobState) -> Any:
     """
     from casrl.config import Config
 
-    from service.spec import resolved_config
+    from service.core.contract import resolved_config
 
     return Config.model_validate(job.config if job.config is not None else resolved_config(job.run_spec))
 
@@ -484,7 +484,7 @@ def seed_stats(
 
 def compare(a: SeedStats, b: SeedStats, metric: str) -> dict[str, Any]:
     """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n."""
-    from service.significance import welch
+    from service.results.significance import welch
 
     test = welch(a.seed_values(metric), b.seed_values(metric))
     return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict()}

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service.store import queries
-from service.store.events import events_after
+from service.core import queries
+from service.core.events import events_after
 
 Key = tuple[str, str]  # (phase, metric name)
 

@@ -28,10 +28,10 @@ from typing import Any, Literal
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service import analysis
-from service.aggregate import cell_means
-from service.metric_cache import MetricCache
-from service.significance import welch
+from service.results import analysis
+from service.results.aggregate import cell_means
+from service.results.cache import MetricCache
+from service.results.significance import welch
 
 Expect = Literal["less", "greater", "similar", "not_much_less", "report"]
 ALPHA = 0.05

@@ -15,8 +15,8 @@ import json
 from collections.abc import Iterator
 from typing import Any
 
-from service.store import queries
-from service.store.db import Database
+from service.core import queries
+from service.core.db import Database
 
 COLUMNS = ("job_id", "env", "method", "seed", "phase", "episode", "cell", "name", "value")
 FORMATS = {

@@ -8,7 +8,7 @@ Why Welch, and why computed here rather than with scipy or a bootstrap:
 * **Variances differ between methods** (a method that never violates has almost no
   spread), so the pooled-variance t-test is wrong and Welch's is the standard fix.
 * **No scipy at run time.**  The service already computes its Student-t bands without
-  scipy (:mod:`service.aggregate`); Welch's test needs the t distribution at a
+  scipy (:mod:`service.results.aggregate`); Welch's test needs the t distribution at a
   *non-integer* degree of freedom (Welch-Satterthwaite), which the regularised
   incomplete beta function gives exactly: ``P(|T| > t) = I_{df/(df+t²)}(df/2, 1/2)``.
   That is forty lines of textbook numerics (a Lentz continued fraction), checked
@@ -21,7 +21,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
-from service.aggregate import CI_LEVEL
+from service.results.aggregate import CI_LEVEL
 
 _EPS = 1e-15
 _TINY = 1e-300

@@ -10,7 +10,7 @@ that diff well in git:
     spec.yaml         the experiment spec, ready for ``casrl submit``
     jobs.json         every job: id, env, method, seed, run key, RunSpec, resolved
                       configuration, status, attempts, error, summary, times
-    metrics.csv       every metric row, in the service's export format (service.exports)
+    metrics.csv       every metric row, in the service's export format (service.results.exports)
     episodes.csv      every episode's context parameters (job_id, phase, episode, cell, params)
     checkpoints/      optional (--checkpoints): the newest checkpoint of every unfinished
                       job, so another machine resumes it instead of starting over
@@ -45,14 +45,14 @@ import yaml
 from sqlalchemy import Table, insert, select, update
 from sqlalchemy.orm import Session
 
-from service import exports
-from service.resubmit import run_key
-from service.store import jobs as transitions
-from service.store.artifacts import ArtifactStore, safe_component
-from service.store.db import Database
-from service.store.events import append_event, append_events
-from service.store.models import PHASES, Episode, Experiment, Job, Metric
-from service.store.types import utcnow
+from service.results import exports
+from service.core.contract import run_key
+from service.core import jobs as transitions
+from service.core.artifacts import ArtifactStore, safe_component
+from service.core.db import Database
+from service.core.events import append_event, append_events
+from service.core.models import PHASES, Episode, Experiment, Job, Metric
+from service.core.types import utcnow
 
 FORMAT = "casrl-experiment-export"
 VERSION = 1
@@ -160,7 +160,7 @@ def _episode_chunks(db: Database, job_ids: list[str]) -> Iterator[bytes]:
 
 
 def _checkpoint_store(job: Job, artifacts: ArtifactStore) -> Any:
-    from workers.checkpoints import FsspecCheckpointStore
+    from service.core.checkpoints import FsspecCheckpointStore
 
     return FsspecCheckpointStore(artifacts, job.id)
 

@@ -18,10 +18,10 @@ import pytest
 import redis
 from sqlalchemy import create_engine, text
 
-from service.settings import Settings
+from service.core.settings import Settings
 from svc_helpers import lease_redis_db, make_settings, require_or_skip
-from service.store import db as dbmod
-from service.store.db import Database, make_engine, migrate
+from service.core import db as dbmod
+from service.core.db import Database, make_engine, migrate
 
 REDIS_BASE = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 PG_BASE = os.environ.get("CASRL_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from service.settings import Settings
+from service.core.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -52,7 +52,7 @@ def lease_redis_db(base_url: str, ttl_s: int = 6 * 3600):  # type: ignore[no-unt
 
 def rq_queue(settings: Settings, name: str = "cpu"):  # type: ignore[no-untyped-def]
     """The RQ queue ``name`` of the store ``settings`` name (queue names are namespaced)."""
-    from service.queue import JobQueue
+    from service.core.queue import JobQueue
 
     return JobQueue.from_settings(settings).queue(name)
 

@@ -18,14 +18,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from service import analysis
-from service.aggregate import band, cell_means, complete_through, row_means, spread, t_critical, window_size
-from service.metric_cache import MetricCache
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store.db import Database
-from service.store.records import write_records
+from service.results import analysis
+from service.results.aggregate import band, cell_means, complete_through, row_means, spread, t_critical, window_size
+from service.results.cache import MetricCache
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as t
+from service.core.db import Database
+from service.core.records import write_records
 
 T2, T1 = 4.302652729749464, 12.706204736174707  # t(0.975, df) from printed tables
 
@@ -65,7 +66,7 @@ def build_known(database: Database, settings: Settings) -> tuple[str, dict[tuple
     """The known set in the store, through the store's own write paths; returns (experiment id, job ids)."""
     spec = ExperimentSpec.model_validate(KNOWN_SPEC)
     with database.write() as s:
-        created = t.create_experiment(s, spec, settings)
+        created = create_experiment(s, spec, settings)
     exp_id = created.experiment.id
     ids = {(j.method, j.seed): j.id for j in _jobs(database, exp_id)}
     with database.write() as s:
@@ -83,7 +84,7 @@ def build_known(database: Database, settings: Settings) -> tuple[str, dict[tuple
 
 
 def _jobs(database: Database, exp_id: str) -> list[Any]:
-    from service.store import queries
+    from service.core import queries
 
     with database.read() as s:
         return queries.job_states(s, exp_id)

@@ -10,11 +10,11 @@ from fastapi.testclient import TestClient
 from rq import Queue
 from rq.serializers import JSONSerializer
 
-from service.app import create_app
-from service.queue import connect
-from service.settings import Settings
-from service.store import jobs as t
-from service.store.records import write_records
+from service.api.app import create_app
+from service.core.queue import connect
+from service.core.settings import Settings
+from service.core import jobs as t
+from service.core.records import write_records
 from svc_helpers import make_settings, rq_queue
 
 KEY = "s3cret-key"
@@ -49,8 +49,8 @@ def test_submit_stores_and_enqueues(client: TestClient, api_settings: Settings) 
 def test_the_job_row_carries_the_run_contract(client: TestClient, api_settings: Settings) -> None:
     """``run_spec`` is ``casrl.RunSpec.model_dump()`` and ``config`` the resolved ``casrl.Config``."""
     from casrl import RunSpec, resolve_config
-    from service.store.db import Database
-    from service.store.models import Job
+    from service.core.db import Database
+    from service.core.models import Job
 
     r = client.post("/experiments", json={**SPEC, "seeds": 1, "overrides": {"cem.population": 30}}, headers=AUTH)
     job_id = r.json()["jobs"][0]["id"]
@@ -122,7 +122,7 @@ def test_reads_progress_metrics_and_pagination(client: TestClient, api_settings:
     assert [e["name"] for e in client.get("/experiments", params={"limit": 2, "offset": 2}).json()["items"]] == ["e0"]
     exp = ids[0]
     job_id = exp["jobs"][0]["id"]
-    from service.store.db import Database
+    from service.core.db import Database
 
     db = Database.from_url(api_settings.resolved_database_url)
     with db.write() as s:
@@ -152,7 +152,7 @@ def test_reads_progress_metrics_and_pagination(client: TestClient, api_settings:
 def test_cancel_and_retry(client: TestClient, api_settings: Settings) -> None:
     exp = client.post("/experiments", json=SPEC, headers=AUTH).json()
     j0 = exp["jobs"][0]["id"]
-    from service.store.db import Database
+    from service.core.db import Database
 
     with Database.from_url(api_settings.resolved_database_url).write() as s:
         t.claim(s, j0, 1, "w")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from service.store.artifacts import ArtifactStore, UnsafePath
-from workers.checkpoints import FsspecCheckpointStore
+from service.core.artifacts import ArtifactStore, UnsafePath
+from service.core.checkpoints import FsspecCheckpointStore
 
 
 def test_local_store_is_atomic_and_lists(tmp_path: Path) -> None:

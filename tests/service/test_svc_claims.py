@@ -10,16 +10,17 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from service import claims
-from service.aggregate import t_cdf_central
-from service.app import create_app
-from service.metric_cache import MetricCache
-from service.settings import Settings
-from service.significance import betainc, t_quantile_two_sided, t_two_sided_p, welch
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store.db import Database
-from service.store.records import write_records
+from service.results import claims
+from service.results.aggregate import t_cdf_central
+from service.api.app import create_app
+from service.results.cache import MetricCache
+from service.core.settings import Settings
+from service.results.significance import betainc, t_quantile_two_sided, t_two_sided_p, welch
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as t
+from service.core.db import Database
+from service.core.records import write_records
 
 A, B = [1.0, 2.0, 3.0, 4.0, 5.5], [2.0, 4.0, 6.5, 9.0]
 
@@ -58,7 +59,7 @@ def test_welch_agrees_with_scipy() -> None:
 
 
 def test_t_tail_at_integer_df_matches_the_exact_closed_form() -> None:
-    """A second, independent formula (service.aggregate's finite series) at integer df."""
+    """A second, independent formula (service.results.aggregate's finite series) at integer df."""
     for df in (1, 2, 3, 4, 7, 12, 30):
         for x in (0.1, 1.0, 2.5, 6.0):
             assert t_two_sided_p(x, df) == pytest.approx(1.0 - t_cdf_central(x, df), rel=1e-10, abs=1e-14)
@@ -116,7 +117,7 @@ def _corner_viol(seed: int, i: int, j: int) -> float:
 def build(database: Database, settings: Settings) -> str:
     spec = ExperimentSpec.model_validate(SPEC)
     with database.write() as s:
-        exp_id = t.create_experiment(s, spec, settings).experiment.id
+        exp_id = create_experiment(s, spec, settings).experiment.id
     with database.write() as s:
         for method, viol in VIOL.items():
             for seed in range(3):
@@ -194,7 +195,7 @@ def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods:
     from casrl.registry import disturbance_space
     from casrl.run import resolve_config
 
-    from service.spec import load_spec_file
+    from service.experiments.spec import load_spec_file
     from svc_helpers import ROOT
 
     spec = load_spec_file(ROOT / path)

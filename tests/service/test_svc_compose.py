@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from service.settings import Settings
-from service.store.artifacts import ArtifactStore
+from service.core.settings import Settings
+from service.core.artifacts import ArtifactStore
 
 ROOT = Path(__file__).resolve().parents[2]
 

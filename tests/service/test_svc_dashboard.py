@@ -23,10 +23,10 @@ import pytest
 import redis
 import uvicorn
 
-from service.app import create_app
-from service.settings import Settings
-from service.store import db as dbmod
-from service.store.db import migrate
+from service.api.app import create_app
+from service.core.settings import Settings
+from service.core import db as dbmod
+from service.core.db import migrate
 from svc_helpers import ROOT, TINY, make_settings, require_or_skip, settings_env, start_worker, stop_process, wait_until, free_port
 
 pytestmark = pytest.mark.timeout(180)

@@ -16,9 +16,9 @@ import pytest
 import uvicorn
 import yaml
 
-from service.app import create_app
-from service.server import effective_host
-from service.settings import Settings
+from service.api.app import create_app
+from service.api.server import effective_host
+from service.core.settings import Settings
 from svc_helpers import ROOT, TINY, make_settings, settings_env, start_worker, stop_process, wait_until, free_port
 from svc_helpers import alive as _alive
 from svc_helpers import assert_all_stopped as _assert_all_stopped

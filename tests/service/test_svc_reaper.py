@@ -8,22 +8,23 @@ from rq import Queue
 from rq.serializers import JSONSerializer
 from sqlalchemy import update
 
-from service.queue import JobQueue, connect
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store import queries
-from service.store.db import Database
-from service.store.models import Job
-from service.store.types import utcnow
+from service.core.queue import JobQueue, connect
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as t
+from service.core import queries
+from service.core.db import Database
+from service.core.models import Job
+from service.core.types import utcnow
 from svc_helpers import rq_queue
-from workers.reaper import ReaperThread, reap_once
+from service.core.reaper import ReaperThread, reap_once
 
 
 def setup(database: Database, settings: Settings, seeds: int = 2) -> list[str]:
     spec = ExperimentSpec.model_validate({"env": "cartpole", "methods": ["casrl"], "seeds": seeds})
     with database.write() as s:
-        created = t.create_experiment(s, spec, settings)
+        created = create_experiment(s, spec, settings)
     JobQueue.from_settings(settings).enqueue(created.deliveries)
     return [d.job_id for d in created.deliveries]
 

@@ -25,14 +25,15 @@ import uvicorn
 import yaml
 from sqlalchemy import delete, select
 
-from service.app import create_app
-from service.queue import JobQueue
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store import queries
-from service.store.db import Database
-from service.store.models import Episode, Job, Metric
+from service.api.app import create_app
+from service.core.queue import JobQueue
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as t
+from service.core import queries
+from service.core.db import Database
+from service.core.models import Episode, Job, Metric
 from svc_helpers import (
     ROOT,
     TINY,
@@ -249,13 +250,13 @@ def _submit(settings: Settings, seeds: int = 1, episodes: int = 2, **overrides: 
     )
     db = Database.from_url(settings.resolved_database_url)
     with db.write() as s:
-        created = t.create_experiment(s, spec, settings)
+        created = create_experiment(s, spec, settings)
     JobQueue.from_settings(settings).enqueue(created.deliveries)
     return [d.job_id for d in created.deliveries]
 
 
 def _store(tmp_path: Path, name: str, redis_url: str, **extra: object) -> Settings:
-    from service.store.db import get_engine, migrate
+    from service.core.db import get_engine, migrate
 
     (tmp_path / name).mkdir()
     url = f"sqlite:///{tmp_path / name / 'casrl.db'}"
@@ -348,7 +349,7 @@ def test_an_uncovered_checkpoint_is_not_resumed_from(tmp_path: Path, sqlite_url:
 
 def test_no_database_handle_crosses_the_fork(tmp_path: Path, sqlite_url: str) -> None:
     """The worker parent's databases have no open handle at the moment it forks a horse."""
-    from service.store import db as dbmod
+    from service.core import db as dbmod
     from workers.worker import guarded_fork, open_store_identity
 
     dbmod.dispose_all()  # the fixture's own migration engine: this process is now a fresh worker parent

@@ -1,4 +1,4 @@
-"""Submitting the same spec again runs only what is missing (service.resubmit).
+"""Submitting the same spec again runs only what is missing (service.experiments.resubmit).
 
 Over HTTP with real Redis and both databases: finished jobs are kept, failed ones
 resumed, in-flight ones left alone, added seeds created, another experiment's finished
@@ -18,14 +18,14 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from service.app import create_app
-from service.queue import JobQueue
-from service.resubmit import run_key
-from service.settings import Settings
-from service.store import jobs as t
-from service.store.db import Database
-from service.store.models import Job, Metric
-from service.store.records import write_records
+from service.api.app import create_app
+from service.core.queue import JobQueue
+from service.core.contract import run_key
+from service.core.settings import Settings
+from service.core import jobs as t
+from service.core.db import Database
+from service.core.models import Job, Metric
+from service.core.records import write_records
 from svc_helpers import TINY, make_settings, start_worker, stop_process, wait_until
 
 SPEC = {"name": "again", "env": "cartpole", "methods": ["casrl"], "seeds": 2, "episodes": 2, "overrides": TINY,

@@ -13,11 +13,12 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from sqlalchemy import func, select
 
-from service import exports
-from service.app import create_app
-from service.settings import Settings
-from service.store.db import Database
-from service.store.models import Metric
+from service.results import exports
+from service.api.app import create_app
+from service.core.settings import Settings
+from service.core.db import Database
+from service.core.models import Metric
+from service.experiments.submit import create_experiment
 from test_svc_aggregate import build_known
 
 MISSING = "exp_0000000000000000"
@@ -99,11 +100,11 @@ def test_figures_are_valid_png_and_svg(client: TestClient, exp_id: str) -> None:
 
 
 def test_figures_of_an_experiment_without_data(client: TestClient, database: Database, settings: Settings) -> None:
-    from service.spec import ExperimentSpec
-    from service.store import jobs as t
+    from service.experiments.spec import ExperimentSpec
+    from service.core import jobs as t
 
     with database.write() as s:
-        exp = t.create_experiment(s, ExperimentSpec.model_validate({"env": "cartpole", "methods": ["pets"]}), settings).experiment
+        exp = create_experiment(s, ExperimentSpec.model_validate({"env": "cartpole", "methods": ["pets"]}), settings).experiment
     for name in ("curves", "heatmap", "model-error"):
         _png(client.get(f"/experiments/{exp.id}/{name}.png").content)
     assert client.get(f"/experiments/{exp.id}/curves").json()["methods"][0]["n"] == []

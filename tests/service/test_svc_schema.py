@@ -10,7 +10,7 @@ from hypothesis import HealthCheck
 from hypothesis import settings as hsettings
 from schemathesis.checks import ignored_auth, positive_data_acceptance
 
-from service.app import create_app
+from service.api.app import create_app
 from svc_helpers import make_settings
 
 KEY = "schema-key"

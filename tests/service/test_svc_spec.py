@@ -11,8 +11,8 @@ from pydantic import ValidationError
 from casrl import RunSpec
 from casrl.config import EvalConfig
 
-from service.spec import MAX_JOBS, ExperimentSpec, SpecError, load_spec_file
-from service.store.jobs import job_id_for
+from service.experiments.spec import MAX_JOBS, ExperimentSpec, SpecError, load_spec_file
+from service.core.jobs import job_id_for
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -11,14 +11,15 @@ import httpx
 import pytest
 import uvicorn
 
-from service.app import create_app
-from service.client import ApiClient
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.sse_client import Event, follow, parse_sse
-from service.store import jobs as t
-from service.store.db import Database
-from service.store.records import write_records
+from service.api.app import create_app
+from service.cli.client import ApiClient
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.cli.sse_client import Event, follow, parse_sse
+from service.core import jobs as t
+from service.core.db import Database
+from service.core.records import write_records
 from svc_helpers import wait_until, free_port
 
 pytestmark = pytest.mark.timeout(90)
@@ -64,7 +65,7 @@ def make_experiment(settings: Settings, seeds: int = 2) -> tuple[Database, str, 
     spec = ExperimentSpec.model_validate({"name": "sse", "env": "cartpole", "methods": ["pets"], "seeds": seeds,
                                           "episodes": 3, "overrides": {"env.episode_steps": 10}})
     with database.write() as s:
-        created = t.create_experiment(s, spec, settings)
+        created = create_experiment(s, spec, settings)
     return database, created.experiment.id, [d.job_id for d in created.deliveries]
 
 

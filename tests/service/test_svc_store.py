@@ -8,16 +8,17 @@ from datetime import timedelta
 import pytest
 from sqlalchemy import inspect, select, update
 
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store import queries
-from service.store.db import Database, migrate
-from service.store.events import events_after
-from service.store.fencing import Superseded
-from service.store.models import Job, Metric
-from service.store.records import write_records
-from service.store.types import utcnow
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import Created, IdempotencyConflict, create_experiment
+from service.core import jobs as t
+from service.core import queries
+from service.core.db import Database, migrate
+from service.core.events import events_after
+from service.core.fencing import Superseded
+from service.core.models import Job, Metric
+from service.core.records import write_records
+from service.core.types import utcnow
 
 
 def make_spec(**kw: object) -> ExperimentSpec:
@@ -26,9 +27,9 @@ def make_spec(**kw: object) -> ExperimentSpec:
     return ExperimentSpec.model_validate(data)
 
 
-def create(db: Database, settings: Settings, key: str | None = None, **kw: object) -> t.Created:
+def create(db: Database, settings: Settings, key: str | None = None, **kw: object) -> Created:
     with db.write() as s:
-        return t.create_experiment(s, make_spec(**kw), settings, key)
+        return create_experiment(s, make_spec(**kw), settings, key)
 
 
 def record(phase: str, episode: int, cell: str | None = None, value: float = 1.0) -> dict:
@@ -55,7 +56,7 @@ def test_create_experiment_and_idempotency(database: Database, settings: Setting
     assert first.created and len(first.deliveries) == 3
     again = create(database, settings, key="k1")
     assert not again.created and again.experiment.id == first.experiment.id and again.deliveries == []
-    with pytest.raises(t.IdempotencyConflict):
+    with pytest.raises(IdempotencyConflict):
         create(database, settings, key="k1", seeds=4)
     with database.read() as s:
         jobs, total = queries.list_jobs(s, first.experiment.id)

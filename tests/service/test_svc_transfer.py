@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from service import analysis, exports
-from service.metric_cache import MetricCache
-from service.settings import Settings
-from service.store.db import Database, migrate
-from service.store.models import Episode, Experiment, Job, Metric
-from service.store.records import write_records
-from service.transfer import ExportError, export_experiment, import_export, open_export
+from service.results import analysis, exports
+from service.results.cache import MetricCache
+from service.core.settings import Settings
+from service.core.db import Database, migrate
+from service.core.models import Episode, Experiment, Job, Metric
+from service.core.records import write_records
+from service.results.transfer import ExportError, export_experiment, import_export, open_export
 from svc_helpers import ROOT, settings_env
 from test_svc_aggregate import build_known
 
@@ -77,7 +77,7 @@ def test_round_trip_keeps_every_row_and_every_number(database: Database, setting
     jobs = json.loads((out / "jobs.json").read_text())
     assert all(j["config"]["adapt_episodes"] == 4 and len(j["run_key"]) == 64 for j in jobs)
     assert all(j["config_matches_run_key"] for j in jobs)
-    from service.spec import load_spec_file
+    from service.experiments.spec import load_spec_file
 
     with database.read() as s:
         assert load_spec_file(out / "spec.yaml").spec_hash() == s.get(Experiment, exp_id).spec_hash  # resubmittable as is
@@ -135,7 +135,7 @@ def test_a_later_export_adds_only_new_rows_and_live_caches_see_them(
     with target.read() as t:
         assert analysis.curves(t, cache, exp_id, metric="return")["methods"][0]["n"][:2] == [3, 3]
     new = [{"phase": "adapt", "episode": 2, "cell": None, "params": {}, "metrics": {"return": 100.0, "violation_rate": 0.0}}]
-    from service.store import jobs as t_
+    from service.core import jobs as t_
 
     with database.write() as s:
         write_records(s, exp_id, ids[("casrl", 2)], new)
@@ -194,7 +194,7 @@ def test_export_and_import_over_http(database: Database, settings: Settings, tar
     """GET /experiments/{id}/export.tar.gz from one service, PUT it to another."""
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
+    from service.api.app import create_app
     from svc_helpers import make_settings
 
     exp_id, _ = build_known(database, settings)

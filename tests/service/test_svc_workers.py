@@ -14,14 +14,15 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from service.queue import JobQueue
-from service.settings import Settings
-from service.spec import ExperimentSpec
-from service.store import jobs as t
-from service.store import queries
-from service.store.db import Database
-from service.store.events import events_after
-from service.store.models import Episode, Job, Metric
+from service.core.queue import JobQueue
+from service.core.settings import Settings
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
+from service.core import jobs as t
+from service.core import queries
+from service.core.db import Database
+from service.core.events import events_after
+from service.core.models import Episode, Job, Metric
 from svc_helpers import TINY, make_settings, start_worker, stop_process, wait_until
 
 pytestmark = pytest.mark.timeout(180)
@@ -34,7 +35,7 @@ def submit(settings: Settings, seeds: int = 1, episodes: int = 2, **overrides: o
     )
     db = Database.from_url(settings.resolved_database_url)
     with db.write() as s:
-        created = t.create_experiment(s, spec, settings)
+        created = create_experiment(s, spec, settings)
     JobQueue.from_settings(settings).enqueue(created.deliveries)
     return [d.job_id for d in created.deliveries]
 

@@ -2,7 +2,7 @@
 
 plotly.js ships inside the ``plotly`` Python package (``package_data/plotly.min.js``),
 so the page needs no CDN and works on a closed network.  The page's own files are in
-``service/dashboard`` and are mounted at ``/dashboard`` by the app.
+``service/api/dashboard`` and are mounted at ``/dashboard`` by the app.
 """
 
 from __future__ import annotations

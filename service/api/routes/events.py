@@ -1,7 +1,7 @@
 """Live progress: the experiment's event log as server-sent events.
 
 Each event's SSE ``id`` is its per-experiment ``seq``.  ``seq`` is gap-free and commits
-in order (see :mod:`service.store.events`), so a client that reconnects with
+in order (see :mod:`service.core.events`), so a client that reconnects with
 ``Last-Event-ID: <seq>`` (browsers do this by themselves) gets exactly the events it
 missed, none twice.  The log lives in the database, so the stream is a poll of
 ``events_after``: any API process serves any client, with no broker in between.
@@ -18,12 +18,12 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Requ
 from sse_starlette import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
-from service.context import ServiceContext
-from service.routes.deps import EXPERIMENT_ID, ctx
-from service.schemas import ErrorOut
-from service.store import queries
-from service.store.events import events_after
-from service.store.models import TERMINAL_STATUSES
+from service.api.context import ServiceContext
+from service.api.deps import EXPERIMENT_ID, ctx
+from service.api.schemas import ErrorOut
+from service.core import queries
+from service.core.events import events_after
+from service.core.models import TERMINAL_STATUSES
 
 router = APIRouter(prefix="/experiments", tags=["live"])
 

@@ -9,11 +9,11 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Resp
 from redis.exceptions import RedisError
 from sqlalchemy.exc import IntegrityError
 
-from service import resubmit
-from service.auth import require_write
-from service.context import ServiceContext
-from service.routes.deps import EXPERIMENT_ID, ctx
-from service.schemas import (
+from service.experiments import resubmit
+from service.api.auth import require_write
+from service.api.context import ServiceContext
+from service.api.deps import EXPERIMENT_ID, ctx
+from service.api.schemas import (
     CancelOut,
     ErrorOut,
     ExperimentOut,
@@ -25,10 +25,11 @@ from service.schemas import (
     ProgressOut,
     brief,
 )
-from service.spec import ExperimentSpec, SpecError, placement_warning
-from service.store import jobs as transitions
-from service.store import queries
-from service.store.models import JOB_STATUSES
+from service.experiments.spec import ExperimentSpec, SpecError, placement_warning
+from service.experiments.submit import IdempotencyConflict
+from service.core import jobs as transitions
+from service.core import queries
+from service.core.models import JOB_STATUSES
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/experiments", tags=["experiments"])
@@ -66,7 +67,7 @@ def submit(
 ) -> ExperimentOut:
     """Expand a spec into (env x method x seed) jobs, store them and enqueue what must run.
 
-    A spec submitted again runs only what is missing (``service.resubmit``): finished
+    A spec submitted again runs only what is missing (``service.experiments.resubmit``): finished
     jobs with the same run key are kept or copied, failed and cancelled ones resume from
     their checkpoints; ``reuse`` in the answer counts each.
     """
@@ -77,7 +78,7 @@ def submit(
     try:
         with c.db.write() as session:
             created = resubmit.submit(session, spec, c.settings, idempotency_key)
-    except transitions.IdempotencyConflict as exc:
+    except IdempotencyConflict as exc:
         raise HTTPException(409, "this Idempotency-Key was used with a different spec") from exc
     except IntegrityError:  # a concurrent request with the same key (or the same spec) won the insert
         with c.db.write() as session:

@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response
 from sqlalchemy import text
 
-from service.context import ServiceContext
-from service.routes.deps import ctx
-from service.schemas import Check, HealthOut
+from service.api.context import ServiceContext
+from service.api.deps import ctx
+from service.api.schemas import Check, HealthOut
 
 router = APIRouter(tags=["health"])
 

@@ -7,14 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Path, Query
 from redis.exceptions import RedisError
 
-from service.auth import require_write
-from service.context import ServiceContext
-from service.routes.deps import JOB_ID, ctx
-from service.routes.experiments import _drop
-from service.schemas import CancelOut, ErrorOut, JobOut, MetricOut, MetricPage
-from service.store import jobs as transitions
-from service.store import queries
-from service.store.models import PHASES
+from service.api.auth import require_write
+from service.api.context import ServiceContext
+from service.api.deps import JOB_ID, ctx
+from service.api.routes.experiments import _drop
+from service.api.schemas import CancelOut, ErrorOut, JobOut, MetricOut, MetricPage
+from service.core import jobs as transitions
+from service.core import queries
+from service.core.models import PHASES
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 

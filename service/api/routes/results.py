@@ -1,7 +1,7 @@
 """Results of an experiment: aggregated curves, heatmaps, model error, summary, figures, exports.
 
-All reads, all open.  The numbers come from :mod:`service.analysis` over the
-process's :class:`~service.metric_cache.MetricCache`, so they follow running jobs.
+All reads, all open.  The numbers come from :mod:`service.results.analysis` over the
+process's :class:`~service.results.cache.MetricCache`, so they follow running jobs.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Res
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.background import BackgroundTask
 
-from service import analysis, claims, exports, figures, transfer
-from service.auth import require_write
-from service.context import ServiceContext
-from service.metric_cache import MetricCache
-from service.routes.deps import EXPERIMENT_ID, ctx
-from service.schemas import ErrorOut
-from service.store import queries
-from service.store.models import PHASES
+from service.results import analysis, claims, exports, figures, transfer
+from service.api.auth import require_write
+from service.api.context import ServiceContext
+from service.results.cache import MetricCache
+from service.api.deps import EXPERIMENT_ID, ctx
+from service.api.schemas import ErrorOut
+from service.core import queries
+from service.core.models import PHASES
 
 router = APIRouter(prefix="/experiments", tags=["results"])
 

@@ -1,0 +1,5 @@
+"""``python -m service.cli``: the ``casrl`` command."""
+
+from service.cli import main
+
+main()
