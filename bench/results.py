@@ -45,6 +45,7 @@ from service.api.app import create_app  # noqa: E402
 from service.results.cache import MetricCache  # noqa: E402
 from service.core.settings import Settings  # noqa: E402
 from service.experiments.spec import ExperimentSpec  # noqa: E402
+from service.experiments.submit import create_experiment  # noqa: E402
 from service.core import jobs as transitions  # noqa: E402
 from service.core import queries  # noqa: E402
 from service.core.db import Database, get_engine, migrate  # noqa: E402
@@ -69,7 +70,7 @@ def populate(db: Database, jobs: int, episodes: int, grid: int) -> str:
     spec = ExperimentSpec.model_validate({"name": "bench", "env": "cartpole", "methods": METHODS, "seeds": seeds,
                                           "episodes": episodes, "grid": {"size": grid}})
     with db.write() as s:
-        created = transitions.create_experiment(s, spec, Settings())
+        created = create_experiment(s, spec, Settings())
     cells = disturbance_space("cartpole").grid(grid)
     rng = np.random.default_rng(0)
     for d in created.deliveries:
@@ -177,7 +178,7 @@ def main() -> None:
         stop.set()
         w.join()
 
-        app.state.metric_cache = MetricCache(enabled=False)  # the baseline: read the table every time
+        app.state.ctx.metric_cache = MetricCache(enabled=False)  # the baseline: read the table every time
         for name, (p, q) in endpoints.items():
             base = measure(http, p, max(10, args.requests // 3), q)
             results[name].update({"baseline_p50_ms": _pct(base, 50), "baseline_p95_ms": _pct(base, 95)})

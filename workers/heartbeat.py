@@ -1,7 +1,7 @@
 """The running job's pulse: a thread in the work-horse.
 
-RQ's own liveness signals live in Redis and are judged every 10 minutes (REFERENCE
-section 7); this heartbeat lives in the job's database row, where the reapers look.  The
+RQ's own liveness signals live in Redis and are judged only every few minutes; this
+heartbeat lives in the job's database row, where the reapers look.  The
 same thread carries control the other way: it notices a cancel request, or that the
 execution was superseded (declared lost and re-enqueued), and raises the stop flag that
 the run loop polls every control step.

@@ -28,17 +28,17 @@ from collections.abc import Callable
 from typing import Any
 
 from casrl.run import RunStopped
-from service.core.queue import JobQueue
-from service.core.settings import Settings, get_settings
 from service.core import jobs as transitions
 from service.core import queries
 from service.core.artifacts import open_store
+from service.core.checkpoints import CoveredCheckpoints, FsspecCheckpointStore
 from service.core.db import Database
 from service.core.fencing import Superseded, is_current
 from service.core.identity import redact
+from service.core.queue import JobQueue
 from service.core.records import EpisodeKey, stored_episode_keys
+from service.core.settings import Settings, get_settings
 from workers import signals
-from service.core.checkpoints import CoveredCheckpoints, FsspecCheckpointStore
 from workers.heartbeat import Heartbeat, StopFlag
 from workers.plan import planned_episodes
 from workers.sink import DbMetricsSink

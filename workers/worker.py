@@ -49,14 +49,19 @@ from service.core.queue import (
     withdraw,
     worker_queues,
 )
-from service.core.settings import Settings
 from service.core import db as dbmod
 from service.core.db import Database, migrate
 from service.core.identity import ForeignStore, Identity, adopt_artifact_root, check_artifact_root, redact
-from workers import signals
 from service.core.reaper import ReaperThread
+from service.core.settings import Settings
+from workers import signals
 
 log = logging.getLogger(__name__)
+
+
+def _rq_level() -> int:
+    """RQ's own level: INFO unless the CLI quietened ``rq.worker`` (``casrl -v`` keeps it)."""
+    return logging.getLogger("rq.worker").level or logging.INFO
 
 _PR_SET_PDEATHSIG = 1
 
@@ -207,7 +212,7 @@ def start_worker(
             )
             log.info("worker %s listening on %s", worker.name, physical)
             try:
-                worked = bool(worker.work(burst=burst, max_jobs=max_jobs, logging_level="INFO")) or worked
+                worked = bool(worker.work(burst=burst, max_jobs=max_jobs, logging_level=_rq_level())) or worked
             except RedisError:
                 log.warning("worker %s: Redis failed during the work loop", worker.name, exc_info=True)
             if burst or max_jobs is not None or worker._stop_requested:

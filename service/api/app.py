@@ -26,8 +26,8 @@ from service.api.context import ServiceContext
 from service.api.routes import dashboard, events, experiments, health, jobs, results
 from service.api.routes.experiments import SpecRejected
 from service.api.schemas import ErrorOut
-from service.core.settings import Settings, get_settings
 from service.core.db import migrate
+from service.core.settings import Settings, get_settings
 
 log = logging.getLogger("casrl.service")
 

@@ -12,3 +12,11 @@ JOB_ID = r"^job_[0-9a-f]{24}$"
 
 def ctx(request: Request) -> ServiceContext:
     return request.app.state.ctx
+
+
+def served_queues(c: ServiceContext) -> set[str] | None:
+    """The logical queues some live worker serves; None when Redis cannot say."""
+    try:
+        return c.queue.served_queues()
+    except Exception:  # noqa: BLE001 - a status read never fails on Redis
+        return None

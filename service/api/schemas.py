@@ -5,10 +5,11 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from service.core.models import Experiment, Job, Metric
 from service.core.queries import Progress
+from service.core.queue import logical_queue, waiting_for
 
 
 class Counts(BaseModel):
@@ -25,6 +26,7 @@ class ProgressOut(BaseModel):
     total: int
     fraction: float = Field(..., ge=0, le=1, description="mean per-job completion (episodes done / total)")
     episodes_done: int
+    episodes_total: int = Field(0, description="episodes the jobs' schedules plan, every phase")
 
     @classmethod
     def of(cls, p: Progress) -> ProgressOut:
@@ -34,6 +36,7 @@ class ProgressOut(BaseModel):
             total=p.total,
             fraction=min(1.0, max(0.0, p.fraction)),
             episodes_done=p.episodes_done,
+            episodes_total=p.episodes_total,
         )
 
 
@@ -69,10 +72,17 @@ class JobOut(JobBrief):
     summary: dict[str, Any] | None
     run_spec: dict[str, Any]
     checkpoint_uri: str | None = None
+    waiting_for: str | None = Field(
+        None, description="for a queued job that no live worker serves: e.g. 'waiting for a cuda worker'"
+    )
 
     @classmethod
-    def of(cls, job: Job, checkpoint_uri: str | None = None) -> JobOut:
-        return cls(**_cols(job, cls), checkpoint_uri=checkpoint_uri)
+    def of(cls, job: Job, checkpoint_uri: str | None = None, served: set[str] | None = None) -> JobOut:
+        """``served``: the logical queues live workers serve (None: unknown, say nothing)."""
+        waiting = None
+        if served is not None and job.status == "queued" and logical_queue(job.queue) not in served:
+            waiting = waiting_for(logical_queue(job.queue), str((job.run_spec or {}).get("device", "cpu")))
+        return cls(**_cols(job, cls), checkpoint_uri=checkpoint_uri, waiting_for=waiting)
 
 
 def brief(job: Job) -> JobBrief:
@@ -80,7 +90,10 @@ def brief(job: Job) -> JobBrief:
 
 
 def _cols(obj: Any, model: type[BaseModel]) -> dict[str, Any]:
-    return {name: getattr(obj, name) for name in model.model_fields if hasattr(obj, name) and name != "checkpoint_uri"}
+    return {name: getattr(obj, name) for name in model.model_fields if hasattr(obj, name) and name not in _DERIVED}
+
+
+_DERIVED = {"checkpoint_uri", "waiting_for"}
 
 
 class MethodProgress(BaseModel):
@@ -170,9 +183,180 @@ class HealthOut(BaseModel):
     redis: Check
     database: Check
     store: Check
-    workers: int = Field(..., description="RQ workers registered in Redis")
+    workers: int = Field(..., description="live workers of this store: presence keys their heartbeats refresh")
     auth: bool = Field(..., description="whether writes require an API key")
+    store_id: str | None = Field(None, description="the database's identity (table store_identity)")
+    queue_namespace: str | None = Field(None, description="the prefix of this store's queue names and Redis keys")
+    artifact_root: str | None = Field(None, description="where this deployment keeps checkpoints")
+    database_url: str | None = Field(None, description="the database URL, without its password")
 
 
 class ErrorOut(BaseModel):
     detail: Any
+
+
+# ----------------------------------------------------------------------------- results
+# What the results endpoints answer (``service.results``).  Open models (extra fields
+# pass through), so a new field in an answer is served before it is documented here.
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+Num = float | None
+StatusCounts = dict[str, int]
+
+
+class SpreadOut(_Open):
+    """A statistic across seeds: n, mean, sample std and the Student-t 95% band of the mean."""
+
+    n: int
+    mean: Num
+    std: Num
+    ci_low: Num
+    ci_high: Num
+
+
+class JobContribution(_Open):
+    id: str
+    seed: int
+    status: str
+    episodes: int = Field(..., description="episodes this job has written for the metric")
+    last_episode: int | None
+    error: str | None
+
+
+class CurveOut(_Open):
+    env: str
+    method: str
+    label: str
+    episodes: list[int]
+    n: list[int] = Field(..., description="seeds with a value, per episode")
+    mean: list[Num]
+    std: list[Num]
+    ci_low: list[Num]
+    ci_high: list[Num]
+    seeds: int
+    seeds_used: int
+    seeds_with_data: int
+    complete_through: int
+    status: StatusCounts
+    jobs: list[JobContribution]
+
+
+class CurvesOut(_Open):
+    experiment_id: str
+    metric: str
+    phase: str
+    include: str
+    episodes: list[int]
+    planned_episodes: int | None
+    ci: str
+    seq: int | None
+    methods: list[CurveOut]
+    notes: list[str]
+
+
+class AxisOut(_Open):
+    name: str
+    values: list[float]
+    unit: str | None
+    nominal: float
+
+
+class HeatmapMethodOut(_Open):
+    env: str
+    method: str
+    mean: list[list[Num]] = Field(..., description="rows are y values, columns x values")
+    std: list[list[Num]]
+    n: list[list[int]]
+    episodes: list[list[int]]
+    seeds: int
+    seeds_with_data: int
+    status: StatusCounts
+
+
+class HeatmapOut(_Open):
+    experiment_id: str
+    metric: str
+    phase: str
+    env: str | None
+    include: str
+    x: AxisOut | None
+    y: AxisOut | None
+    params: list[AxisOut]
+    fixed: dict[str, float] = Field(..., description="the parameters held fixed, at these grid values")
+    scale: dict[str, Num]
+    cell: str
+    seq: int | None
+    methods: list[HeatmapMethodOut]
+
+
+class ModelErrorMethodOut(_Open):
+    env: str
+    method: str
+    status: StatusCounts
+    phases: dict[str, dict[str, dict[str, Any]]] = Field(
+        ..., description="phase -> mse_safe / mse_unsafe -> spread across seeds and the number of episodes"
+    )
+
+
+class ModelErrorOut(_Open):
+    experiment_id: str
+    definition: str
+    ci: str
+    seq: int | None
+    methods: list[ModelErrorMethodOut]
+
+
+class SummaryMethodOut(_Open):
+    env: str
+    method: str
+    seeds: int
+    status: StatusCounts
+    planned_adapt_episodes: int
+    early_window: list[int]
+    final_window: list[int]
+    final_return: SpreadOut
+    violation_rate: SpreadOut
+    early_violation_rate: SpreadOut
+    eval_return: SpreadOut
+    eval_violation_rate: SpreadOut
+
+
+class ComparisonOut(_Open):
+    """``a`` vs ``b`` on one per-seed statistic: the difference, its 95% Welch interval and Welch's t-test."""
+
+    env: str
+    metric: str
+    a: str
+    b: str
+    n_a: int
+    n_b: int
+    mean_a: Num
+    mean_b: Num
+    difference: Num
+    ci_low: Num
+    ci_high: Num
+    t: Num
+    df: Num
+    p: Num
+    note: str | None = None
+
+
+class SummaryOut(_Open):
+    experiment_id: str
+    window: float
+    definitions: dict[str, str]
+    seq: int | None
+    methods: list[SummaryMethodOut]
+    comparisons: list[ComparisonOut]
+
+
+class ClaimsOut(_Open):
+    experiment_id: str
+    window: float
+    include: str
+    alpha: float
+    test: str
+    seq: int | None
+    claims: list[dict[str, Any]] = Field(..., description="per environment and claim: its checks, their tests and verdicts")

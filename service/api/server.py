@@ -31,7 +31,10 @@ def effective_host(settings: Settings, host: str | None = None) -> str:
     return host
 
 
-def serve(settings: Settings, host: str | None = None, port: int | None = None, log_level: str = "info") -> None:
+def serve(
+    settings: Settings, host: str | None = None, port: int | None = None, log_level: str = "info", access_log: bool = True
+) -> None:
+    """``access_log=False`` (the CLI's default; ``casrl -v`` turns it on) drops uvicorn's line per request."""
     import uvicorn
 
     from service.api.app import create_app
@@ -39,4 +42,4 @@ def serve(settings: Settings, host: str | None = None, port: int | None = None, 
     bind = effective_host(settings, host)
     if not settings.auth_enabled:
         log.warning("writes are open (no API key); serving on http://%s:%s only", bind, port or settings.port)
-    uvicorn.run(create_app(settings), host=bind, port=port or settings.port, log_level=log_level)
+    uvicorn.run(create_app(settings), host=bind, port=port or settings.port, log_level=log_level, access_log=access_log)

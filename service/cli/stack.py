@@ -41,11 +41,11 @@ from pathlib import Path
 
 import httpx
 
-from service.core.queue import JobQueue, backoff, connect, register_deployment
-from service.core.settings import Settings
 from service.core import jobs as transitions
 from service.core.db import Database, migrate
 from service.core.identity import Identity, adopt_artifact_root, redact
+from service.core.queue import JobQueue, backoff, connect, register_deployment
+from service.core.settings import Settings
 
 log = logging.getLogger("casrl.stack")
 

@@ -16,7 +16,12 @@ from service.core.fencing import Superseded
 
 log = logging.getLogger(__name__)
 
-_NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
+#: a checkpoint's file name, ``ckpt-000012.pt`` (the episode count it resumes at)
+CHECKPOINT_NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
+
+
+def checkpoint_file(episode: int) -> str:
+    return f"ckpt-{int(episode):06d}.pt"
 
 
 class FsspecCheckpointStore:
@@ -29,15 +34,15 @@ class FsspecCheckpointStore:
     def _existing(self) -> list[int]:
         found = []
         for name in self.artifacts.list(self._dir):
-            m = _NAME.match(name)
+            m = CHECKPOINT_NAME.match(name)
             if m:
                 found.append(int(m.group(1)))
         return sorted(found)
 
     def save(self, episode: int, blob: bytes) -> None:
-        self.artifacts.put_bytes((*self._dir, f"ckpt-{int(episode):06d}.pt"), blob)
+        self.artifacts.put_bytes((*self._dir, checkpoint_file(episode)), blob)
         for old in self._existing()[: -self.keep]:
-            self.artifacts.delete((*self._dir, f"ckpt-{old:06d}.pt"))
+            self.artifacts.delete((*self._dir, checkpoint_file(old)))
 
     def latest(self) -> tuple[int, bytes] | None:
         return next(self.newest_first(), None)
@@ -45,7 +50,7 @@ class FsspecCheckpointStore:
     def newest_first(self) -> Iterator[tuple[int, bytes]]:
         for episode in reversed(self._existing()):
             try:
-                yield episode, self.artifacts.get_bytes((*self._dir, f"ckpt-{episode:06d}.pt"))
+                yield episode, self.artifacts.get_bytes((*self._dir, checkpoint_file(episode)))
             except FileNotFoundError:  # pruned by a concurrent save: take the next newest
                 continue
 

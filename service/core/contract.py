@@ -39,3 +39,22 @@ def run_key(run_spec: RunSpec | dict[str, Any]) -> str:
     spec = run.model_dump(exclude={"device", "threads"})
     text = json.dumps({"spec": spec, "config": resolved_config(run)}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+@lru_cache(maxsize=512)
+def _planned_count(run_json: str) -> int:
+    from casrl.config import Config
+    from casrl.registry import method_class
+    from casrl.run import build_schedule
+
+    run = RunSpec.model_validate_json(run_json)
+    cfg = Config.model_validate(resolved_config(run))
+    return len(build_schedule(cfg, run.env, run.seed, method_class(run.method).pretrains))
+
+
+def planned_episode_count(run: RunSpec) -> int:
+    """How many episodes the library's schedule plans for the job (every phase).
+
+    The schedule's length does not depend on the seed, so seeds share one count.
+    """
+    return _planned_count(run.model_copy(update={"seed": 0, "device": "cpu", "threads": None}).model_dump_json())

@@ -29,14 +29,14 @@ from typing import Any
 from sqlalchemy import and_, or_, select, update
 from sqlalchemy.orm import Session
 
-from service.core.queue import Delivery
-from service.core.settings import Settings
 from casrl.spec import RunSpec
-from service.core.contract import resolved_config
+from service.core.contract import planned_episode_count, resolved_config
 from service.core.events import append_event, append_events
 from service.core.fencing import fence
-from service.core.models import ACTIVE_STATUSES, Job
+from service.core.models import Job
+from service.core.queue import Delivery
 from service.core.records import EpisodeKey, stored_episode_keys, stored_summary
+from service.core.settings import Settings
 from service.core.types import utcnow
 
 
@@ -82,6 +82,7 @@ def job_row(
         "max_attempts": settings.max_attempts,
         "lost_count": 0,
         "episodes_done": 0,
+        "episodes_total": planned_episode_count(run),
         "cancel_requested": False,
         "enqueued_at": now,
         "created_at": now,
@@ -394,7 +395,3 @@ def retry_job(session: Session, job_id: str) -> Delivery:
     assert job is not None
     _status_event(session, job, "queued", reason="retry")
     return _delivery(job)
-
-
-def is_active(status: str) -> bool:
-    return status in ACTIVE_STATUSES

@@ -36,7 +36,6 @@ BigId = BigInteger().with_variant(Integer(), "sqlite")
 JOB_STATUSES = ("queued", "running", "finished", "failed", "cancelled")
 ACTIVE_STATUSES = ("queued", "running")
 TERMINAL_STATUSES = ("finished", "failed", "cancelled")
-PHASES = ("pretrain", "adapt", "eval")
 
 
 class Base(DeclarativeBase):

@@ -38,6 +38,8 @@ class Progress:
     total: int = 0
     fraction: float = 0.0
     episodes_done: int = 0
+    #: the episodes the jobs' schedules plan (a job planned before this was stored counts 0)
+    episodes_total: int = 0
 
     @property
     def status(self) -> str:
@@ -64,7 +66,9 @@ _FRACTION = func.sum(
 
 def _progress_rows(session: Session, *where: Any, group: list[Any]) -> list[Any]:
     return session.execute(
-        select(*group, Job.status, func.count(), _FRACTION, func.sum(Job.episodes_done)).where(*where).group_by(*group, Job.status)
+        select(*group, Job.status, func.count(), _FRACTION, func.sum(Job.episodes_done), func.sum(Job.episodes_total))
+        .where(*where)
+        .group_by(*group, Job.status)
     ).all()
 
 
@@ -78,13 +82,14 @@ def progress_by(session: Session, experiment_ids: list[str]) -> dict[str, Progre
     if not experiment_ids:
         return {}
     fractions: dict[str, float] = defaultdict(float)
-    for exp_id, status, n, frac, done in _progress_rows(
+    for exp_id, status, n, frac, done, planned in _progress_rows(
         session, Job.experiment_id.in_(experiment_ids), group=[Job.experiment_id]
     ):
         p = out[exp_id]
         p.counts[status] = int(n)
         p.total += int(n)
         p.episodes_done += int(done or 0)
+        p.episodes_total += int(planned or 0)
         fractions[exp_id] += float(frac or 0.0)
     for exp_id, p in out.items():
         p.fraction = fractions[exp_id] / p.total if p.total else 0.0
@@ -95,13 +100,14 @@ def method_progress(session: Session, experiment_id: str) -> dict[tuple[str, str
     """Per (env, method) progress: the CLI draws one bar per method from this."""
     out: dict[tuple[str, str], Progress] = defaultdict(Progress)
     fractions: dict[tuple[str, str], float] = defaultdict(float)
-    for env, method, status, n, frac, done in _progress_rows(
+    for env, method, status, n, frac, done, planned in _progress_rows(
         session, Job.experiment_id == experiment_id, group=[Job.env, Job.method]
     ):
         p = out[(env, method)]
         p.counts[status] = int(n)
         p.total += int(n)
         p.episodes_done += int(done or 0)
+        p.episodes_total += int(planned or 0)
         fractions[(env, method)] += float(frac or 0.0)
     for key, p in out.items():
         p.fraction = fractions[key] / p.total if p.total else 0.0

@@ -48,6 +48,19 @@ def physical_queue(logical: str, priority: str) -> str:
     return logical if priority == "normal" else f"{logical}-{priority}"
 
 
+def logical_queue(physical: str) -> str:
+    """``cpu-high`` -> ``cpu``: the queue a worker is started with."""
+    for p in PRIORITIES:
+        if p != "normal" and physical.endswith(f"-{p}"):
+            return physical[: -len(p) - 1]
+    return physical
+
+
+def waiting_for(logical: str, device: str) -> str:
+    """What a queued job that no live worker serves waits for: ``waiting for a cuda worker``."""
+    return f"waiting for a {'cuda' if device.startswith('cuda') else logical} worker"
+
+
 def worker_queues(logicals: Sequence[str]) -> list[str]:
     """The physical queues a worker listens on, highest priority first."""
     out: list[str] = []

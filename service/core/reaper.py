@@ -19,10 +19,10 @@ import logging
 import threading
 from dataclasses import dataclass, field
 
-from service.core.queue import Delivery, JobQueue
-from service.core.settings import Settings
 from service.core import jobs as transitions
 from service.core.db import Database
+from service.core.queue import Delivery, JobQueue
+from service.core.settings import Settings
 
 log = logging.getLogger(__name__)
 

@@ -12,16 +12,17 @@ the same transaction, so it never lags what is stored.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Table, func, select, update
 from sqlalchemy.orm import Session
 
+from casrl.run import PHASES
 from service.core.events import append_event
 from service.core.fencing import fence
-from service.core.models import PHASES, Episode, Job, Metric
+from service.core.models import Episode, Job, Metric
+from service.core.types import finite_or_none
 
 #: (phase, episode, cell) with cell '' when the record has none: one stored episode
 EpisodeKey = tuple[str, int, str]
@@ -49,14 +50,6 @@ def _insert_ignore(session: Session, table: Table, rows: Sequence[dict[str, Any]
         )
         inserted += len(session.execute(stmt).all())
     return inserted
-
-
-def _finite(value: Any) -> float | None:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
 
 
 def _cell(record: dict[str, Any]) -> str:
@@ -89,7 +82,7 @@ def write_records(
             "phase": rec["phase"],
             "episode": int(rec["episode"]),
             "cell": _cell(rec),
-            "params": {k: _finite(v) for k, v in (rec.get("params") or {}).items()},
+            "params": {k: finite_or_none(v) for k, v in (rec.get("params") or {}).items()},
         }
         for rec in records
     ]
@@ -100,7 +93,7 @@ def write_records(
             "episode": int(rec["episode"]),
             "cell": _cell(rec),
             "name": str(name),
-            "value": _finite(value),
+            "value": finite_or_none(value),
         }
         for rec in records
         for name, value in rec["metrics"].items()
@@ -123,7 +116,7 @@ def write_records(
                         "phase": rec["phase"],
                         "episode": int(rec["episode"]),
                         "cell": rec.get("cell"),
-                        "metrics": {k: _finite(v) for k, v in rec["metrics"].items()},
+                        "metrics": {k: finite_or_none(v) for k, v in rec["metrics"].items()},
                     }
                     for rec in records
                 ],

@@ -35,15 +35,15 @@ from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.orm import Session
 
 from casrl.spec import RunSpec
-from service.core.queue import Delivery, physical_queue
-from service.core.settings import Settings
-from service.core.contract import resolved_config, run_key
-from service.experiments.spec import ExperimentSpec
-from service.experiments.submit import create_experiment
 from service.core import jobs as transitions
+from service.core.contract import resolved_config, run_key
 from service.core.events import append_event, append_events
 from service.core.models import Episode, Experiment, Job, Metric
+from service.core.queue import Delivery, physical_queue
+from service.core.settings import Settings
 from service.core.types import utcnow
+from service.experiments.spec import ExperimentSpec
+from service.experiments.submit import create_experiment
 
 _CHUNK = 500
 

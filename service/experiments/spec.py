@@ -362,10 +362,11 @@ def placement_warning(spec: ExperimentSpec, served: set[str]) -> str | None:
     queue = spec.queue()
     if queue in served:
         return None
+    from service.core.queue import waiting_for
+
     device = spec.resources.device
-    what = "cuda" if device.startswith("cuda") else queue
     return (
-        f"resources: waiting for a {what} worker: no live worker serves queue {queue!r} (device {device}); "
+        f"resources: {waiting_for(queue, device)}: no live worker serves queue {queue!r} (device {device}); "
         f"start one with CASRL_QUEUES={queue} casrl worker"
     )
 

@@ -26,6 +26,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from service.core.types import finite_or_none
+
 CI_LEVEL = 0.95
 CI_KIND = (
     "95% two-sided Student-t interval for the mean across seeds: "
@@ -161,7 +163,7 @@ def tolist(a: np.ndarray, digits: int | None = None) -> list[float | None]:
     a = np.asarray(a, dtype=float)
     if digits is not None:
         a = np.round(a, digits)
-    return [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+    return [finite_or_none(v) for v in a.tolist()]
 
 
 # ----------------------------------------------------------------------------- windows

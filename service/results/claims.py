@@ -28,10 +28,13 @@ from typing import Any, Literal
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service.results import analysis
+from service.core.types import finite_or_none
 from service.results.aggregate import cell_means
 from service.results.cache import MetricCache
+from service.results.grid import Grid, grid_for
+from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, read_columns, used_jobs
 from service.results.significance import welch
+from service.results.summary import SeedStats, seed_stats
 
 Expect = Literal["less", "greater", "similar", "not_much_less", "report"]
 ALPHA = 0.05
@@ -56,7 +59,7 @@ class Side:
 
 @dataclass(frozen=True)
 class Check:
-    metric: str  # a statistic of analysis.seed_stats; with a region: an eval metric (e.g. violation_rate)
+    metric: str  # a statistic of seed_stats; with a region: an eval metric (e.g. violation_rate)
     a: Side
     b: Side
     expect: Expect
@@ -165,13 +168,13 @@ def claim_verdict(verdicts: list[str]) -> str:
 
 
 # ----------------------------------------------------------------------------- regions of the grid
-def _in_region(region: str, grid: analysis.Grid, index: tuple[int, ...]) -> bool:
+def _in_region(region: str, grid: Grid, index: tuple[int, ...]) -> bool:
     sizes = {n: len(grid.values[n]) for n in grid.names}
     varied = [k for k, n in enumerate(grid.names) if sizes[n] > 1]
     kind, _, name = region.partition(":")
     if kind in ("high", "low"):
         if name not in grid.names:
-            raise analysis.ResultError(f"region {region!r}: {grid.env} has no parameter {name!r}")
+            raise ResultError(f"region {region!r}: {grid.env} has no parameter {name!r}")
         k = grid.names.index(name)
         return index[k] == (sizes[name] - 1 if kind == "high" else 0)
     if kind == "corners":
@@ -183,22 +186,22 @@ def _in_region(region: str, grid: analysis.Grid, index: tuple[int, ...]) -> bool
         return bool(varied) and all(
             index[k] in middle(sizes[grid.names[k]]) and 0 < index[k] < sizes[grid.names[k]] - 1 for k in varied
         )
-    raise analysis.ResultError(f"unknown region {region!r}")
+    raise ResultError(f"unknown region {region!r}")
 
 
 def region_values(
     session: Session, cache: MetricCache, experiment_id: str, env: str, method: str, metric: str, region: str, include: str
 ) -> list[float | None]:
     """Per seed: the mean over the region's cells of the seed's mean eval ``metric`` in each cell."""
-    jobs, snap = analysis._read(session, cache, experiment_id, [("eval", metric)])
-    group = next((g for g in analysis._groups(jobs, env, None, include) if g.method == method), None)
+    jobs, snap = read_columns(session, cache, experiment_id, [("eval", metric)])
+    group = next((g for g in job_groups(jobs, env, None, include) if g.method == method), None)
     if group is None:
         return []
-    grid = analysis.grid_for(group.jobs[0])
+    grid = grid_for(group.jobs[0])
     codes = {cell_id: code for code, cell_id in enumerate(snap.cell_ids)}
     chosen = sorted(c for cell_id, c in codes.items() if cell_id in grid.cells and _in_region(region, grid, grid.cells[cell_id]))
-    used = analysis._used(group, include)
-    rows, v = analysis._rows(snap.columns[("eval", metric)], snap, used)
+    used = used_jobs(group, include)
+    rows, v = column_rows(snap.columns[("eval", metric)], snap, used)
     slot = np.full(max(len(snap.cell_ids), 1), -1, dtype=np.int64)
     slot[chosen] = np.arange(len(chosen))
     pos = slot[v.cell] if len(v.cell) else np.empty(0, dtype=np.int64)
@@ -208,7 +211,7 @@ def region_values(
     count = ok.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         per_seed = np.where(count > 0, np.where(ok, per_cell, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan)
-    return [None if not np.isfinite(x) else float(x) for x in per_seed]
+    return [finite_or_none(x) for x in per_seed]
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -217,11 +220,11 @@ def evaluate(
     cache: MetricCache,
     experiment_id: str,
     claims: tuple[Claim, ...] = PAPER_CLAIMS,
-    window: float = analysis.DEFAULT_WINDOW,
+    window: float = DEFAULT_WINDOW,
     include: str = "all",
 ) -> dict[str, Any]:
     """Every claim on every environment of the experiment: per check the test and its verdict."""
-    stats, snap, jobs = analysis.seed_stats(session, cache, experiment_id, None, window, include, extra=True)
+    stats, snap, jobs = seed_stats(session, cache, experiment_id, None, window, include, extra=True)
     by_key = {(s.group.env, s.group.method): s for s in stats}
     envs = sorted({j.env for j in jobs})
     out = []
@@ -259,7 +262,7 @@ def _run_check(
     experiment_id: str,
     env: str,
     check: Check,
-    by_key: dict[tuple[str, str], analysis.SeedStats],
+    by_key: dict[tuple[str, str], SeedStats],
     include: str,
 ) -> dict[str, Any]:
     head = {
@@ -280,7 +283,7 @@ def _run_check(
 
     try:
         test = welch(values(check.a), values(check.b)).as_dict()
-    except analysis.ResultError as exc:  # e.g. a sampled evaluation has no grid regions
+    except ResultError as exc:  # e.g. a sampled evaluation has no grid regions
         return {**head, "verdict": "not run", "note": str(exc)}
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin)}
 

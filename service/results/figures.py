@@ -1,4 +1,4 @@
-"""Paper-style figures from the results payloads of :mod:`service.results.analysis`.
+"""Paper-style figures from the results payloads (curves, heatmap, model error).
 
 Curves with 95 % bands, one line per method (Fig. 4/6 of the paper); heatmaps over two
 disturbance parameters, side by side per method on one shared colour scale (Fig. 5);

@@ -32,7 +32,6 @@ import hashlib
 import io
 import json
 import os
-import re
 import shutil
 from collections import defaultdict
 from collections.abc import Iterator
@@ -45,20 +44,21 @@ import yaml
 from sqlalchemy import Table, insert, select, update
 from sqlalchemy.orm import Session
 
-from service.results import exports
-from service.core.contract import run_key
+from casrl.run import PHASES
 from service.core import jobs as transitions
 from service.core.artifacts import ArtifactStore, safe_component
+from service.core.checkpoints import CHECKPOINT_NAME, checkpoint_file
+from service.core.contract import run_key
 from service.core.db import Database
 from service.core.events import append_event, append_events
-from service.core.models import PHASES, Episode, Experiment, Job, Metric
+from service.core.models import Episode, Experiment, Job, Metric
 from service.core.types import utcnow
+from service.results import exports
 
 FORMAT = "casrl-experiment-export"
 VERSION = 1
 MANIFEST = "experiment.json"
 EPISODE_COLUMNS = ("job_id", "phase", "episode", "cell", "params")
-_CKPT = re.compile(r"^ckpt-\d{6,}\.pt$")
 _CHUNK = 1000
 #: the job columns an export carries (the rest are execution details of the source store)
 JOB_FIELDS = (
@@ -210,7 +210,7 @@ def export_experiment(
             latest = _checkpoint_store(job, artifacts).latest()
             if latest is None:
                 continue
-            rel = f"checkpoints/{job.id}/ckpt-{int(latest[0]):06d}.pt"
+            rel = f"checkpoints/{job.id}/{checkpoint_file(latest[0])}"
             (out / rel).parent.mkdir(parents=True, exist_ok=True)
             files[rel] = {"sha256": _atomic_write(out / rel, latest[1])}
             keep.add(out / rel)
@@ -397,7 +397,7 @@ def import_export(db: Database, root: Path, artifacts: ArtifactStore | None = No
     if artifacts is not None:
         for rel in sorted(exp_data.manifest.get("files", {})):
             parts = rel.split("/")
-            if len(parts) != 3 or parts[0] != "checkpoints" or parts[1] not in jobs_by_id or not _CKPT.match(parts[2]):
+            if len(parts) != 3 or parts[0] != "checkpoints" or parts[1] not in jobs_by_id or not CHECKPOINT_NAME.match(parts[2]):
                 continue
             target = ("jobs", parts[1], "checkpoints", parts[2])
             if not artifacts.exists(target):

@@ -18,9 +18,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from service.results import analysis
 from service.results.aggregate import band, cell_means, complete_through, row_means, spread, t_critical, window_size
 from service.results.cache import MetricCache
+from service.results.curves import curves
+from service.results.heatmap import heatmap
+from service.results.jobs import ResultError
+from service.results.model_error import model_error
+from service.results.summary import summary
 from service.core.settings import Settings
 from service.experiments.spec import ExperimentSpec
 from service.experiments.submit import create_experiment
@@ -153,7 +157,7 @@ def test_windows_and_cell_means_by_hand() -> None:
 # ----------------------------------------------------------------------------- the known set, through the store
 def test_curves_on_the_known_set(known: tuple[Database, str, dict]) -> None:
     database, exp_id, _ = known
-    c = run(database, analysis.curves, exp_id)
+    c = run(database, curves, exp_id)
     assert c["episodes"] == [0, 1, 2, 3] and c["planned_episodes"] == 4
     casrl, pets = by_method(c)["casrl"], by_method(c)["pets"]
     assert casrl["n"] == [3, 3, 1, 2]
@@ -171,13 +175,13 @@ def test_curves_on_the_known_set(known: tuple[Database, str, dict]) -> None:
     assert any("pets: 2 job(s) still queued" in n for n in c["notes"])
     assert any("casrl: seed 2 is running (2 episodes so far)" in n for n in c["notes"])
 
-    fin = by_method(run(database, analysis.curves, exp_id, include="finished"))["casrl"]
+    fin = by_method(run(database, curves, exp_id, include="finished"))["casrl"]
     assert fin["n"] == [2, 2, 1, 2] and fin["mean"] == [2.0, 3.0, 3.0, 5.0] and fin["seeds_used"] == 2
 
 
 def test_heatmap_slices_the_3d_grid_by_hand(known: tuple[Database, str, dict]) -> None:
     database, exp_id, _ = known
-    h = run(database, analysis.heatmap, exp_id, method="casrl", x="l", y="p_m", at={"c_m": 1.0})
+    h = run(database, heatmap, exp_id, method="casrl", x="l", y="p_m", at={"c_m": 1.0})
     assert (h["x"]["name"], h["y"]["name"], h["fixed"]) == ("l", "p_m", {"c_m": 1.0})
     assert h["x"]["values"] == [0.2, 1.0] and h["y"]["values"] == [0.2, 1.0]
     m = by_method(h)["casrl"]
@@ -187,22 +191,22 @@ def test_heatmap_slices_the_3d_grid_by_hand(known: tuple[Database, str, dict]) -
     assert m["std"][1][1] == pytest.approx(math.sqrt(72)) and m["std"][0][1] is None
     assert h["scale"] == {"min": 4.0, "max": 14.0}
 
-    low = by_method(run(database, analysis.heatmap, exp_id, method="casrl", x="l", y="p_m", at={"c_m": 0.2}))["casrl"]
+    low = by_method(run(database, heatmap, exp_id, method="casrl", x="l", y="p_m", at={"c_m": 0.2}))["casrl"]
     assert low["mean"] == [[1.0, 5.0], [3.0, 7.0]] and low["n"] == [[1, 1], [1, 1]]
-    other = run(database, analysis.heatmap, exp_id, method="casrl", x="c_m", y="l", at={"p_m": 1.0})
+    other = run(database, heatmap, exp_id, method="casrl", x="c_m", y="l", at={"p_m": 1.0})
     assert by_method(other)["casrl"]["mean"] == [[3.0, 4.0], [7.0, 14.0]]
-    both = run(database, analysis.heatmap, exp_id, x="l", y="p_m", at={"c_m": 1.0})
+    both = run(database, heatmap, exp_id, x="l", y="p_m", at={"c_m": 1.0})
     assert [m["method"] for m in both["methods"]] == ["casrl", "pets"]
     assert by_method(both)["pets"]["n"] == [[0, 0], [0, 0]]  # no eval data yet: an empty grid, not an error
-    with pytest.raises(analysis.ResultError, match="not on the grid"):
-        run(database, analysis.heatmap, exp_id, at={"c_m": 0.5})
-    with pytest.raises(analysis.ResultError, match="unknown parameter"):
-        run(database, analysis.heatmap, exp_id, x="gravity")
+    with pytest.raises(ResultError, match="not on the grid"):
+        run(database, heatmap, exp_id, at={"c_m": 0.5})
+    with pytest.raises(ResultError, match="unknown parameter"):
+        run(database, heatmap, exp_id, x="gravity")
 
 
 def test_summary_and_model_error_by_hand(known: tuple[Database, str, dict]) -> None:
     database, exp_id, _ = known
-    s = by_method(run(database, analysis.summary, exp_id, window=0.25))
+    s = by_method(run(database, summary, exp_id, window=0.25))
     casrl = s["casrl"]
     assert casrl["early_window"] == [0, 1] and casrl["final_window"] == [3, 4]
     assert casrl["final_return"]["n"] == 2 and casrl["final_return"]["mean"] == 5.0  # seed 2 has not reached episode 3
@@ -214,7 +218,7 @@ def test_summary_and_model_error_by_hand(known: tuple[Database, str, dict]) -> N
     assert casrl["eval_return"]["n"] == 2 and casrl["eval_return"]["mean"] == pytest.approx((4.5 + 15.0) / 2)
     assert s["pets"]["final_return"]["n"] == 0 and s["pets"]["early_violation_rate"]["mean"] == 0.5
 
-    me = by_method(run(database, analysis.model_error, exp_id))
+    me = by_method(run(database, model_error, exp_id))
     safe = me["casrl"]["phases"]["adapt"]["mse_safe"]
     assert (safe["n"], safe["mean"], safe["episodes"]) == (2, pytest.approx(0.3), 4)
     assert safe["std"] == pytest.approx(math.sqrt(0.02))
@@ -224,16 +228,16 @@ def test_summary_and_model_error_by_hand(known: tuple[Database, str, dict]) -> N
 def test_the_cache_follows_new_and_replayed_writes(known: tuple[Database, str, dict]) -> None:
     database, exp_id, ids = known
     cache = MetricCache()
-    first = run(database, analysis.curves, exp_id, cache)
+    first = run(database, curves, exp_id, cache)
     assert by_method(first)["casrl"]["n"][2] == 1
     with database.write() as s:  # a replayed episode 1 (different value: ignored) and a new episode 2
         write_records(s, exp_id, ids[("casrl", 2)], [
             {"phase": "adapt", "episode": 1, "cell": None, "params": {}, "metrics": {"return": 600.0}},
             {"phase": "adapt", "episode": 2, "cell": None, "params": {}, "metrics": {"return": 7.0}},
         ])
-    after = run(database, analysis.curves, exp_id, cache)
-    fresh = run(database, analysis.curves, exp_id, MetricCache(enabled=False))
+    after = run(database, curves, exp_id, cache)
+    fresh = run(database, curves, exp_id, MetricCache(enabled=False))
     casrl = by_method(after)["casrl"]
     assert casrl["n"][2] == 2 and casrl["mean"][2] == 5.0 and casrl["mean"][1] == 4.0  # first write wins
     assert after["methods"] == fresh["methods"] and after["seq"] == fresh["seq"] > first["seq"]
-    assert by_method(run(database, analysis.curves, exp_id, cache))["casrl"]["mean"] == casrl["mean"]
+    assert by_method(run(database, curves, exp_id, cache))["casrl"]["mean"] == casrl["mean"]

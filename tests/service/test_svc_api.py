@@ -175,12 +175,37 @@ def test_unknown_ids(client: TestClient) -> None:
     assert client.post("/jobs/job_000000000000000000000000/cancel", headers=AUTH).status_code == 404
 
 
-def test_health(client: TestClient) -> None:
+def test_health(client: TestClient, api_settings: Settings) -> None:
     r = client.get("/health")
     assert r.status_code == 200
     body = r.json()
     assert body["redis"]["ok"] and body["database"]["ok"] and body["store"]["ok"] and body["auth"] is True
     assert body["workers"] == 0
+    # which deployment this is: what a worker must share to serve it
+    assert body["queue_namespace"] == rq_queue(api_settings).name.split(":")[0] == f"casrl-{body['store_id'][:12]}"
+    assert body["artifact_root"] == api_settings.resolved_artifact_url and body["database_url"]
+
+
+def test_a_queued_job_no_worker_serves_says_what_it_waits_for(client: TestClient) -> None:
+    r = client.post("/experiments", json={**SPEC, "seeds": 1, "resources": {"device": "cuda"}}, headers=AUTH)
+    assert r.status_code == 201 and "waiting for a cuda worker" in r.json()["warnings"][0]
+    job_id = r.json()["jobs"][0]["id"]
+    assert client.get(f"/jobs/{job_id}").json()["waiting_for"] == "waiting for a cuda worker"
+    jobs = client.get(f"/experiments/{r.json()['id']}/jobs").json()["items"]
+    assert [j["waiting_for"] for j in jobs] == ["waiting for a cuda worker"]
+    progress = client.get(f"/experiments/{r.json()['id']}").json()["progress"]
+    assert progress["episodes_done"] == 0 and progress["episodes_total"] > 0  # planned when submitted
+
+
+def test_results_endpoints_are_documented() -> None:
+    from service.core.settings import Settings
+
+    schema = create_app(Settings()).openapi()
+    for path, model in (("curves", "CurvesOut"), ("heatmap", "HeatmapOut"), ("model-error", "ModelErrorOut"),
+                        ("summary", "SummaryOut"), ("claims", "ClaimsOut")):
+        ok = schema["paths"][f"/experiments/{{experiment_id}}/{path}"]["get"]["responses"]["200"]
+        assert ok["content"]["application/json"]["schema"]["$ref"].endswith(model), path
+    assert "mean" in schema["components"]["schemas"]["CurveOut"]["properties"]
 
 
 def test_health_reports_a_dead_redis(tmp_path: Path, sqlite_url: str) -> None:

@@ -159,7 +159,7 @@ def test_follow_survives_a_server_restart(server: Server) -> None:
 
 
 def test_cli_wait_follows_the_stream(server: Server) -> None:
-    from service.cli import wait_for
+    from service.cli.progress import wait_for
 
     database, exp_id, jobs = make_experiment(server.settings)
     client = ApiClient(server.url)

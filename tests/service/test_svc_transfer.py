@@ -12,8 +12,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from service.results import analysis, exports
+from service.results import exports
 from service.results.cache import MetricCache
+from service.results.curves import curves
+from service.results.heatmap import heatmap
+from service.results.model_error import model_error
+from service.results.summary import summary
 from service.core.settings import Settings
 from service.core.db import Database, migrate
 from service.core.models import Episode, Experiment, Job, Metric
@@ -99,12 +103,12 @@ def test_round_trip_keeps_every_row_and_every_number(database: Database, setting
         assert (after[jid].summary, after[jid].error if j.status == "failed" else None) == (
             j.summary, j.error if j.status == "failed" else None)
     # the results are the same numbers, computed from the imported store
-    for fn, kw in ((analysis.summary, {"window": 0.25}), (analysis.curves, {"metric": "return"}),
-                   (analysis.heatmap, {"metric": "return", "method": "casrl"}), (analysis.model_error, {})):
+    for fn, kw in ((summary, {"window": 0.25}), (curves, {"metric": "return"}),
+                   (heatmap, {"metric": "return", "method": "casrl"}), (model_error, {})):
         with database.read() as s, target.read() as t:
             a, b = fn(s, MetricCache(), exp_id, **kw), fn(t, MetricCache(), exp_id, **kw)
         a.pop("seq"), b.pop("seq")
-        if fn is not analysis.summary:
+        if fn is not summary:
             for m in a["methods"] + b["methods"]:
                 m.pop("status", None), m.pop("jobs", None)
             a.pop("notes", None), b.pop("notes", None)
@@ -133,7 +137,7 @@ def test_a_later_export_adds_only_new_rows_and_live_caches_see_them(
     import_export(target, tmp_path / "e1")
     cache = MetricCache()  # a running API's cache, filled before the second import
     with target.read() as t:
-        assert analysis.curves(t, cache, exp_id, metric="return")["methods"][0]["n"][:2] == [3, 3]
+        assert curves(t, cache, exp_id, metric="return")["methods"][0]["n"][:2] == [3, 3]
     new = [{"phase": "adapt", "episode": 2, "cell": None, "params": {}, "metrics": {"return": 100.0, "violation_rate": 0.0}}]
     from service.core import jobs as t_
 
@@ -146,8 +150,8 @@ def test_a_later_export_adds_only_new_rows_and_live_caches_see_them(
     assert metric_rows(target, exp_id) == metric_rows(database, exp_id)
     with target.read() as t:
         assert t.get(Job, ids[("casrl", 2)]).status == "finished"
-        live = analysis.curves(t, cache, exp_id, metric="return")
-        fresh = analysis.curves(t, MetricCache(), exp_id, metric="return")
+        live = curves(t, cache, exp_id, metric="return")
+        fresh = curves(t, MetricCache(), exp_id, metric="return")
     assert live["methods"][0]["mean"] == fresh["methods"][0]["mean"]
     assert live["methods"][0]["n"][2] == 2  # seeds 0 and 2 now have episode 2
 

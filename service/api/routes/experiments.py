@@ -9,10 +9,10 @@ from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Resp
 from redis.exceptions import RedisError
 from sqlalchemy.exc import IntegrityError
 
-from service.experiments import resubmit
 from service.api.auth import require_write
 from service.api.context import ServiceContext
-from service.api.deps import EXPERIMENT_ID, ctx
+from service.api.deps import EXPERIMENT_ID, ctx, served_queues
+from service.experiments import resubmit
 from service.api.schemas import (
     CancelOut,
     ErrorOut,
@@ -25,11 +25,11 @@ from service.api.schemas import (
     ProgressOut,
     brief,
 )
-from service.experiments.spec import ExperimentSpec, SpecError, placement_warning
-from service.experiments.submit import IdempotencyConflict
 from service.core import jobs as transitions
 from service.core import queries
 from service.core.models import JOB_STATUSES
+from service.experiments.spec import ExperimentSpec, SpecError, placement_warning
+from service.experiments.submit import IdempotencyConflict
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/experiments", tags=["experiments"])
@@ -152,7 +152,8 @@ def list_jobs(
         if queries.get_experiment(session, experiment_id) is None:
             raise HTTPException(404, f"no experiment {experiment_id}")
         items, total = queries.list_jobs(session, experiment_id, status_, method, limit, offset)
-    return JobPage(total=total, limit=limit, offset=offset, items=[JobOut.of(j) for j in items])
+    served = served_queues(c) if any(j.status == "queued" for j in items) else None
+    return JobPage(total=total, limit=limit, offset=offset, items=[JobOut.of(j, served=served) for j in items])
 
 
 @router.post(

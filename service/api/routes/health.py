@@ -8,6 +8,7 @@ from sqlalchemy import text
 from service.api.context import ServiceContext
 from service.api.deps import ctx
 from service.api.schemas import Check, HealthOut
+from service.core.identity import load_identity, redact
 
 router = APIRouter(tags=["health"])
 
@@ -22,7 +23,11 @@ def _check(fn) -> Check:  # type: ignore[no-untyped-def]
 
 @router.get("/health", response_model=HealthOut, responses={503: {"model": HealthOut, "description": "degraded"}})
 def health(response: Response, c: ServiceContext = Depends(ctx)) -> HealthOut:
-    """200 when Redis, the database and the artifact store all answer; 503 otherwise."""
+    """200 when Redis, the database and the artifact store all answer; 503 otherwise.
+
+    Also which deployment this is: the store identity, its queue namespace, the artifact
+    root and the database (a worker must name the same ones to serve it).
+    """
 
     def db() -> None:
         with c.db.read() as session:
@@ -37,6 +42,12 @@ def health(response: Response, c: ServiceContext = Depends(ctx)) -> HealthOut:
             workers = c.queue.worker_count()
         except Exception:  # noqa: BLE001
             workers = 0
+    store_id = None
+    if database.ok:
+        try:
+            store_id = load_identity(c.db).id
+        except Exception:  # noqa: BLE001 - an unmigrated database has no identity yet
+            store_id = None
     ok = redis.ok and database.ok and store.ok
     if not ok:
         response.status_code = 503
@@ -47,4 +58,8 @@ def health(response: Response, c: ServiceContext = Depends(ctx)) -> HealthOut:
         store=store,
         workers=workers,
         auth=c.settings.auth_enabled,
+        store_id=store_id,
+        queue_namespace=c.queue.namespace if redis.ok else None,
+        artifact_root=c.settings.resolved_artifact_url,
+        database_url=redact(c.settings.resolved_database_url),
     )

@@ -7,14 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Path, Query
 from redis.exceptions import RedisError
 
+from casrl.run import PHASES
 from service.api.auth import require_write
 from service.api.context import ServiceContext
-from service.api.deps import JOB_ID, ctx
+from service.api.deps import JOB_ID, ctx, served_queues
 from service.api.routes.experiments import _drop
 from service.api.schemas import CancelOut, ErrorOut, JobOut, MetricOut, MetricPage
 from service.core import jobs as transitions
 from service.core import queries
-from service.core.models import PHASES
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -35,7 +35,7 @@ def get_job(job_id: JobId, c: ServiceContext = Depends(ctx)) -> JobOut:
         job = queries.get_job(session, job_id)
         if job is None:
             raise HTTPException(404, f"no job {job_id}")
-    return JobOut.of(job, checkpoint_uri=_checkpoint_uri(c, job_id))
+    return JobOut.of(job, checkpoint_uri=_checkpoint_uri(c, job_id), served=served_queues(c))
 
 
 @router.get("/{job_id}/metrics", response_model=MetricPage, responses={404: {"model": ErrorOut}})

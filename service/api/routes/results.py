@@ -1,12 +1,12 @@
 """Results of an experiment: aggregated curves, heatmaps, model error, summary, figures, exports.
 
-All reads, all open.  The numbers come from :mod:`service.results.analysis` over the
-process's :class:`~service.results.cache.MetricCache`, so they follow running jobs.
+All reads, all open.  The numbers come from :mod:`service.results` over the process's
+:class:`~service.results.cache.MetricCache` (owned by the ``ServiceContext``), so they
+follow running jobs.  Every JSON answer has a response model (``service.api.schemas``).
 """
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -14,14 +14,19 @@ from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Res
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.background import BackgroundTask
 
-from service.results import analysis, claims, exports, figures, transfer
+from casrl.run import PHASES
 from service.api.auth import require_write
 from service.api.context import ServiceContext
-from service.results.cache import MetricCache
 from service.api.deps import EXPERIMENT_ID, ctx
-from service.api.schemas import ErrorOut
+from service.api.schemas import ClaimsOut, CurvesOut, ErrorOut, HeatmapOut, ModelErrorOut, SummaryOut
 from service.core import queries
-from service.core.models import PHASES
+from service.results import claims, exports, figures, transfer
+from service.results.cache import MetricCache
+from service.results.curves import curves
+from service.results.heatmap import heatmap, parse_at
+from service.results.jobs import DEFAULT_WINDOW, NotFound, ResultError
+from service.results.model_error import model_error
+from service.results.summary import summary
 
 router = APIRouter(prefix="/experiments", tags=["results"])
 
@@ -37,26 +42,20 @@ IncludeQ = Annotated[
 ]
 FigFmt = Annotated[str, Path(pattern="^(png|svg)$")]
 ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
-_cache_lock = threading.Lock()
 
 
-def metric_cache(request: Request) -> MetricCache:
-    """One cache per app (so per process), made on first use."""
-    state = request.app.state
-    with _cache_lock:
-        cache = getattr(state, "metric_cache", None)
-        if cache is None:
-            cache = state.metric_cache = MetricCache()
-    return cache
+def metric_cache(c: ServiceContext = Depends(ctx)) -> MetricCache:
+    """The process's metric cache, owned by its ``ServiceContext``."""
+    return c.metric_cache
 
 
 def _run(c: ServiceContext, fn: Callable[..., dict[str, Any]], cache: MetricCache, experiment_id: str, **kw: Any) -> dict[str, Any]:
     try:
         with c.db.read() as session:
             return fn(session, cache, experiment_id, **kw)
-    except analysis.NotFound as exc:
+    except NotFound as exc:
         raise HTTPException(404, f"no experiment {experiment_id}") from exc
-    except analysis.ResultError as exc:
+    except ResultError as exc:
         raise HTTPException(422, str(exc)) from exc
 
 
@@ -69,7 +68,7 @@ def _figure(data: bytes, fmt: str, name: str) -> Response:
 
 
 # ----------------------------------------------------------------------------- curves
-@router.get("/{experiment_id}/curves", responses=ERRORS)
+@router.get("/{experiment_id}/curves", response_model=CurvesOut, responses=ERRORS)
 def get_curves(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
@@ -86,7 +85,7 @@ def get_curves(
     cancelled) are left out of that episode's statistics; ``n``, ``jobs`` and ``notes``
     report who contributed what.
     """
-    return _run(c, analysis.curves, cache, experiment_id, metric=metric, phase=phase, env=env, method=method, include=include)
+    return _run(c, curves, cache, experiment_id, metric=metric, phase=phase, env=env, method=method, include=include)
 
 
 @router.get("/{experiment_id}/curves.{fmt}", responses=ERRORS, response_class=Response)
@@ -102,17 +101,17 @@ def get_curves_figure(
 ) -> Response:
     """Curves with 95% bands, one panel per metric and one line per method (PNG or SVG)."""
     names = [m for m in metric.split(",") if m][:6]
-    panels = [_run(c, analysis.curves, cache, experiment_id, metric=m, phase=phase, env=env, include=include) for m in names]
+    panels = [_run(c, curves, cache, experiment_id, metric=m, phase=phase, env=env, include=include) for m in names]
     return _figure(figures.curves_figure(panels, fmt), fmt, f"{experiment_id}-curves")
 
 
 # ----------------------------------------------------------------------------- heatmap
 def _heatmap(c: ServiceContext, cache: MetricCache, experiment_id: str, **kw: Any) -> dict[str, Any]:
     try:
-        kw["at"] = analysis.parse_at(kw.get("at"))
-    except analysis.ResultError as exc:
+        kw["at"] = parse_at(kw.get("at"))
+    except ResultError as exc:
         raise HTTPException(422, str(exc)) from exc
-    return _run(c, analysis.heatmap, cache, experiment_id, **kw)
+    return _run(c, heatmap, cache, experiment_id, **kw)
 
 
 AxisQ = Annotated[str | None, Query(pattern=_NAME, description="a disturbance parameter (default: the first two varied)")]
@@ -122,7 +121,7 @@ AtQ = Annotated[
 ]
 
 
-@router.get("/{experiment_id}/heatmap", responses=ERRORS)
+@router.get("/{experiment_id}/heatmap", response_model=HeatmapOut, responses=ERRORS)
 def get_heatmap(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
@@ -159,7 +158,7 @@ def get_heatmap_figure(
 
 
 # ----------------------------------------------------------------------------- model error, summary
-@router.get("/{experiment_id}/model-error", responses=ERRORS)
+@router.get("/{experiment_id}/model-error", response_model=ModelErrorOut, responses=ERRORS)
 def get_model_error(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
@@ -168,7 +167,7 @@ def get_model_error(
     include: IncludeQ = "all",
 ) -> dict[str, Any]:
     """One-step MSE in the safe (``mse_safe``) and unsafe (``mse_unsafe``) region, per method and phase."""
-    return _run(c, analysis.model_error, cache, experiment_id, env=env, include=include)
+    return _run(c, model_error, cache, experiment_id, env=env, include=include)
 
 
 @router.get("/{experiment_id}/model-error.{fmt}", responses=ERRORS, response_class=Response)
@@ -181,31 +180,31 @@ def get_model_error_figure(
     include: IncludeQ = "all",
 ) -> Response:
     """Bars of safe / unsafe model error per method and phase, with 95% intervals (PNG or SVG)."""
-    payload = _run(c, analysis.model_error, cache, experiment_id, env=env, include=include)
+    payload = _run(c, model_error, cache, experiment_id, env=env, include=include)
     return _figure(figures.model_error_figure(payload, fmt), fmt, f"{experiment_id}-model-error")
 
 
-@router.get("/{experiment_id}/summary", responses=ERRORS)
+@router.get("/{experiment_id}/summary", response_model=SummaryOut, responses=ERRORS)
 def get_summary(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
     env: EnvQ = None,
-    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = analysis.DEFAULT_WINDOW,
+    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = DEFAULT_WINDOW,
     include: IncludeQ = "all",
     versus: Annotated[str | None, Query(pattern=_NAME, description="compare only against this method (as b)")] = None,
 ) -> dict[str, Any]:
     """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
     and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n."""
-    return _run(c, analysis.summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
+    return _run(c, summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
 
 
-@router.get("/{experiment_id}/claims", responses=ERRORS)
+@router.get("/{experiment_id}/claims", response_model=ClaimsOut, responses=ERRORS)
 def get_claims(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
-    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = analysis.DEFAULT_WINDOW,
+    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> dict[str, Any]:
     """The paper's claims C1-C5 as checks on this experiment: per check the Welch test and a verdict, per claim a verdict."""
@@ -217,7 +216,7 @@ def get_claims_markdown(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
-    window: Annotated[float, Query(gt=0, le=1)] = analysis.DEFAULT_WINDOW,
+    window: Annotated[float, Query(gt=0, le=1)] = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> Response:
     """The claims table as markdown (what ``casrl report`` writes to ``claims.md``)."""

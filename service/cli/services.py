@@ -1,0 +1,92 @@
+"""The processes: ``casrl serve`` (the API), ``casrl worker`` and ``casrl up`` (all of them, locally)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from service.cli.app import app, configure_logging, console, out_console, settings_from, verbose
+from service.core.settings import Settings
+
+
+@app.command()
+def serve(
+    host: Annotated[str | None, typer.Option(help="bind address (127.0.0.1 unless API keys are set)")] = None,
+    port: Annotated[int | None, typer.Option(help="port")] = None,
+) -> None:
+    """Run the HTTP API (uvicorn)."""
+    from service.api.server import serve as run_server
+
+    configure_logging()
+    run_server(settings_from(), host, port, access_log=verbose())
+
+
+@app.command()
+def worker(
+    queues: Annotated[str | None, typer.Option(help="comma-separated logical queues, e.g. gpu,cpu")] = None,
+    burst: Annotated[bool, typer.Option(help="exit when the queues are empty")] = False,
+    threads: Annotated[int | None, typer.Option(help="torch threads per job when the spec sets none")] = None,
+    name: Annotated[str | None, typer.Option(help="worker name (default host.pid)")] = None,
+    reaper: Annotated[bool, typer.Option(help="run a reaper thread in this worker")] = True,
+    max_jobs: Annotated[int | None, typer.Option(help="exit after this many jobs")] = None,
+) -> None:
+    """Run an RQ worker for casrl jobs."""
+    from service.core.identity import ForeignStore
+    from workers.worker import start_worker
+
+    configure_logging()
+    settings = settings_from(worker_threads=threads)
+    qs = [q.strip() for q in queues.split(",") if q.strip()] if queues else None
+    try:
+        start_worker(settings, qs, burst=burst, name=name, reaper=reaper, max_jobs=max_jobs)
+    except ForeignStore as exc:  # never serve a deployment this worker cannot write for
+        console.print(f"[red]casrl worker refuses to start:[/red] {exc}")
+        raise typer.Exit(2) from exc
+
+
+@app.command()
+def up(
+    workers: Annotated[int, typer.Option(min=0, max=64, help="worker processes")] = 1,
+    port: Annotated[int, typer.Option(help="API port")] = 8000,
+    data_dir: Annotated[Path | None, typer.Option(help="local state (default ./casrl-data)")] = None,
+    submit_spec: Annotated[
+        Path | None,
+        typer.Option("--submit", exists=True, dir_okay=False, help="submit this spec, wait for it, print a summary, stop"),
+    ] = None,
+) -> None:
+    """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
+    from service.cli.stack import up as run_stack
+
+    configure_logging()
+    then = None
+    if submit_spec is not None:
+        then = lambda api_url: _submit_and_wait(submit_spec, api_url, settings)  # noqa: E731
+    settings = settings_from(data_dir=data_dir)
+    raise typer.Exit(run_stack(settings, workers=workers, port=port, then=then))
+
+
+def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
+    """``casrl up --submit``: the one-line demo from a fresh clone."""
+    import yaml
+
+    from service.cli.client import ApiClient
+    from service.cli.progress import wait_for
+    from service.cli.tables import summary_table
+
+    client = ApiClient(api_url, Settings().api_key)
+    exp: dict[str, Any] = client.submit(yaml.safe_load(spec.read_text()))
+    exp_id = exp["id"]
+    console.print(f"experiment [bold]{exp_id}[/bold]: {exp['job_count']} jobs")
+    final = wait_for(client, exp_id)
+    out_console().print(summary_table(client.jobs(exp_id)))
+    console.print(f"status: {final['progress']['status']}")
+    console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
+    own = settings.data_dir != Settings().data_dir
+    env = f"CASRL_DATA_DIR={settings.data_dir} " if own else ""
+    console.print(
+        f"look at it again: {env}casrl report {exp_id} --store --out report (figures, summary, claims; no server needed);\n"
+        f"  with the stack up ({'casrl up --data-dir ' + str(settings.data_dir) if own else 'casrl up'}): casrl status {exp_id}, "
+        f"{api_url}/#/experiments/{exp_id} (dashboard), {api_url}/experiments/{exp_id}/summary"
+    )
+    return 0 if final["progress"]["status"] == "finished" else 1

@@ -1,0 +1,76 @@
+"""The CLI's tables: experiments, jobs, and the per-method summary of finished runs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.table import Table
+
+from service.results.aggregate import spread
+
+
+def mean_std(values: list[float | None]) -> str:
+    """``mean ± std`` across seeds (one value: itself; none: ``-``)."""
+    s = spread(values)
+    if s.n == 0 or s.mean is None:
+        return "-"
+    if s.std is None:
+        return f"{s.mean:.3g}"
+    return f"{s.mean:.3g} ± {s.std:.2g}"
+
+
+def summary_table(jobs: list[dict[str, Any]]) -> Table:
+    """Per (env, method): job outcomes and mean ± std across seeds of the run summaries."""
+    table = Table(title="summary (mean ± std across seeds)")
+    for col in ("env", "method", "jobs", "finished", "failed", "adapt return", "adapt violations", "eval return", "eval violations"):
+        table.add_column(col)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for job in jobs:
+        groups.setdefault((job["env"], job["method"]), []).append(job)
+    for (env, method), items in sorted(groups.items()):
+        summaries = [j.get("summary") or {} for j in items if j["status"] == "finished"]
+
+        def pick(phase: str, key: str) -> list[float | None]:
+            return [s.get(phase, {}).get(key) for s in summaries if isinstance(s.get(phase), dict)]
+
+        table.add_row(
+            env,
+            method,
+            str(len(items)),
+            str(sum(j["status"] == "finished" for j in items)),
+            str(sum(j["status"] == "failed" for j in items)),
+            mean_std(pick("adapt", "return")),
+            mean_std(pick("adapt", "violation_rate")),
+            mean_std(pick("eval", "return")),
+            mean_std(pick("eval", "violation_rate")),
+        )
+    return table
+
+
+def experiments_table(page: dict[str, Any]) -> Table:
+    table = Table(title=f"experiments ({page['total']})")
+    table.add_column("id", no_wrap=True)
+    for col in ("name", "created", "jobs", "status", "progress"):
+        table.add_column(col)
+    for e in page["items"]:
+        p = e["progress"]
+        table.add_row(e["id"], e["name"], e["created_at"][:19], str(e["job_count"]), p["status"], f"{p['fraction']:.0%}")
+    return table
+
+
+def job_state(job: dict[str, Any]) -> str:
+    """The job's status, with why a queued job is not starting (``waiting for a cuda worker``)."""
+    waiting = job.get("waiting_for")
+    return f"{job['status']} ({waiting})" if job["status"] == "queued" and waiting else job["status"]
+
+
+def jobs_table(jobs: list[dict[str, Any]]) -> Table:
+    table = Table()
+    table.add_column("job", no_wrap=True)
+    for col in ("env", "method", "seed", "status", "attempt", "episodes", "heartbeat", "error"):
+        table.add_column(col)
+    for j in jobs:
+        episodes = f"{j['episodes_done']}/{j['episodes_total']}" if j.get("episodes_total") else str(j["episodes_done"])
+        table.add_row(j["id"], j["env"], j["method"], str(j["seed"]), job_state(j), str(j["attempt"]), episodes,
+                      (j.get("heartbeat_at") or "")[11:19], (j.get("error") or "")[:60])
+    return table

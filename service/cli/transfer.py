@@ -1,0 +1,70 @@
+"""``casrl export`` and ``casrl import``: an experiment as a folder, read from and into the store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from service.cli.app import app, console, settings_from
+
+
+def _store(database_url: str | None, artifact_url: str | None) -> tuple[Any, Any]:
+    """The database (migrated) and the artifact store the settings name, or the ones given."""
+    from service.core.artifacts import open_store
+    from service.core.db import Database, migrate
+
+    settings = settings_from(database_url=database_url, artifact_url=artifact_url)
+    db = Database.from_url(settings.resolved_database_url)
+    migrate(db.engine)
+    return db, open_store(settings.resolved_artifact_url, settings.artifact_options)
+
+
+@app.command("export")
+def export_cmd(
+    experiment_id: Annotated[str, typer.Argument(help="an experiment id")],
+    out: Annotated[Path, typer.Option("--out", help="the export folder (created; its files are replaced)")],
+    checkpoints: Annotated[bool, typer.Option("--checkpoints", help="also the newest checkpoint of every unfinished job")] = False,
+    database_url: Annotated[str | None, typer.Option(help="this database instead of DATABASE_URL")] = None,
+    artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
+) -> None:
+    """Write everything an experiment's figures and claims are computed from into a folder (reads the store)."""
+    from service.results.transfer import export_experiment
+
+    db, artifacts = _store(database_url, artifact_url)
+    try:
+        manifest = export_experiment(db, experiment_id, out, artifacts, checkpoints=checkpoints)
+    except KeyError as exc:
+        console.print(f"[red]no experiment {experiment_id} in {db.engine.url.render_as_string(hide_password=True)}[/red]")
+        raise typer.Exit(1) from exc
+    c = manifest["counts"]
+    console.print(f"exported {experiment_id}: {c['jobs']} jobs {c['by_status']}, {c['metric_rows']} metric rows, "
+                  f"{c['episode_rows']} episodes, {c['checkpoints']} checkpoints")
+    print(out)
+
+
+@app.command("import")
+def import_cmd(
+    folder: Annotated[Path, typer.Argument(help="an export folder (casrl export)", exists=True, file_okay=False)],
+    database_url: Annotated[str | None, typer.Option(help="this database instead of DATABASE_URL")] = None,
+    artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
+) -> None:
+    """Load an export into the store (SQLite or PostgreSQL); importing again changes nothing."""
+    from service.results.transfer import ExportError, import_export
+
+    db, artifacts = _store(database_url, artifact_url)
+    try:
+        result = import_export(db, folder, artifacts)
+    except ExportError as exc:
+        console.print(f"[red]import refused:[/red] {exc}")
+        raise typer.Exit(1) from exc
+    console.print(
+        f"imported {result.experiment_id} ({'new' if result.created else 'already here'}): {result.jobs_added} jobs added, "
+        f"{result.jobs_updated} updated, {result.metric_rows_added} metric rows, {result.episode_rows_added} episodes, "
+        f"{result.checkpoints_added} checkpoints"
+    )
+    for note in result.notes:
+        console.print(f"[yellow]note:[/yellow] {note}")
+    console.print(f"next: casrl report {result.experiment_id} --store --out DIR")
+    print(result.experiment_id)

@@ -1,0 +1,165 @@
+"""The summary: per method, one number per seed for each statistic, and every pair compared.
+
+Definitions (also in ``docs/service.md``):
+
+* **final return**: per seed, the mean return over the last ``ceil(window · E)``
+  adaptive episodes (at least 1), ``E`` the planned number of adaptive episodes; a
+  seed counts once it has written at least one episode of that window.
+* **violation rate**: per seed, the mean per-episode violation rate (unsafe steps /
+  steps) over all the adaptive episodes it has written.
+* **early violation rate**: the same over the first ``ceil(window · E)`` adaptive
+  episodes: the safety cost of adapting, which CASRL aims to keep low.
+* **eval return / violation rate**: per seed, the mean over its evaluation episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from service.core.queries import JobState
+from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread, tolist, window_size
+from service.results.cache import MetricCache, Snapshot
+from service.results.jobs import DEFAULT_WINDOW, Group, ResultError, job_groups, planned_adapt_episodes, read_columns, column_rows, used_jobs
+
+
+#: the summary's per-seed statistics, in table order
+SUMMARY_METRICS = ("final_return", "violation_rate", "early_violation_rate", "eval_return", "eval_violation_rate")
+#: further per-seed statistics the claims use (not in the summary table)
+EXTRA_METRICS = ("early_excess_violation_rate", "mse_safe", "mse_unsafe")
+_SUMMARY_KEYS = [("adapt", "return"), ("adapt", "violation_rate"), ("eval", "return"), ("eval", "violation_rate")]
+_EXTRA_KEYS = [("adapt", "mse_safe"), ("adapt", "mse_unsafe")]
+
+
+@dataclass
+class SeedStats:
+    """One (env, method): per-seed values of each statistic, aligned with ``seeds`` (NaN = none)."""
+
+    group: Group
+    used: list[JobState]
+    planned: int
+    early: tuple[int, int]
+    final: tuple[int, int]
+    values: dict[str, np.ndarray]
+
+    @property
+    def seeds(self) -> list[int]:
+        return [j.seed for j in self.used]
+
+    def seed_values(self, name: str) -> list[float | None]:
+        return tolist(self.values[name])
+
+
+def seed_stats(
+    session: Session,
+    cache: MetricCache,
+    experiment_id: str,
+    env: str | None = None,
+    window: float = DEFAULT_WINDOW,
+    include: str = "all",
+    extra: bool = False,
+) -> tuple[list[SeedStats], Snapshot, list[JobState]]:
+    """Per (env, method) the per-seed values behind the summary (and, with ``extra``, the claims).
+
+    Seeds are the unit: every statistic is one number per seed, and the summary's
+    spreads and the comparisons' Welch tests are computed over those numbers.
+    """
+    if not 0.0 < window <= 1.0:
+        raise ResultError(f"window must be in (0, 1], got {window}")
+    jobs, snap = read_columns(session, cache, experiment_id, _SUMMARY_KEYS + (_EXTRA_KEYS if extra else []))
+    out = []
+    for group in job_groups(jobs, env, None, include):
+        used = used_jobs(group, include)
+        planned = max((planned_adapt_episodes(j) for j in used), default=0)
+
+        def matrix(key: tuple[str, str]) -> np.ndarray:
+            rows, v = column_rows(snap.columns[key], snap, used)
+            width = max(planned, int(v.episode.max()) + 1 if len(v.episode) else 0)
+            return seed_matrix(rows, v.episode, v.value, (len(used), width))
+
+        ret, vio = matrix(("adapt", "return")), matrix(("adapt", "violation_rate"))
+        e_ret, e_vio = matrix(("eval", "return")), matrix(("eval", "violation_rate"))
+        w = window_size(planned, window)
+        final = (planned - w, planned)
+        values = {
+            "final_return": row_means(ret, *final),
+            "violation_rate": row_means(vio, 0, vio.shape[1]),
+            "early_violation_rate": row_means(vio, 0, w),
+            "eval_return": row_means(e_ret, 0, e_ret.shape[1]),
+            "eval_violation_rate": row_means(e_vio, 0, e_vio.shape[1]),
+        }
+        if extra:
+            values["early_excess_violation_rate"] = values["early_violation_rate"] - values["violation_rate"]
+            for _, name in _EXTRA_KEYS:
+                m = matrix(("adapt", name))
+                values[name] = row_means(m, 0, m.shape[1])
+        out.append(SeedStats(group, used, planned, (0, w), final, values))
+    return out, snap, jobs
+
+
+def compare(a: SeedStats, b: SeedStats, metric: str) -> dict[str, Any]:
+    """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n."""
+    from service.results.significance import welch
+
+    test = welch(a.seed_values(metric), b.seed_values(metric))
+    return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict()}
+
+
+def summary(
+    session: Session,
+    cache: MetricCache,
+    experiment_id: str,
+    env: str | None = None,
+    window: float = DEFAULT_WINDOW,
+    include: str = "all",
+    versus: str | None = None,
+) -> dict[str, Any]:
+    """Method x (final return, violation rate, early violation rate, eval return / violations),
+    and every pair of methods compared on each (``versus``: only the pairs with that method, as b)."""
+    stats, snap, _ = seed_stats(session, cache, experiment_id, env, window, include)
+    out = []
+    for st in stats:
+        out.append(
+            {
+                "env": st.group.env,
+                "method": st.group.method,
+                "seeds": len(st.group.jobs),
+                "status": st.group.status_counts(),
+                "planned_adapt_episodes": st.planned,
+                "early_window": list(st.early),
+                "final_window": list(st.final),
+                **{name: spread(st.seed_values(name)).as_dict() for name in SUMMARY_METRICS},
+            }
+        )
+    if versus is not None and not any(st.group.method == versus for st in stats):
+        raise ResultError(f"versus: no jobs of method {versus!r}")
+    comparisons = []
+    for i, a in enumerate(stats):
+        for b in stats[i + 1 :] if versus is None else stats:
+            if a.group.env != b.group.env or a is b:
+                continue
+            if versus is not None and b.group.method != versus:
+                continue
+            comparisons += [compare(a, b, name) for name in SUMMARY_METRICS]
+    return {
+        "experiment_id": experiment_id,
+        "window": window,
+        "definitions": {
+            "final_return": "per seed: mean return over the last ceil(window*E) adaptive episodes (E planned); "
+            "a seed counts once it has written one of them",
+            "violation_rate": "per seed: mean per-episode violation rate (unsafe steps / steps) over its adaptive episodes",
+            "early_violation_rate": "per seed: mean violation rate over the first ceil(window*E) adaptive episodes",
+            "eval_return": "per seed: mean return over its evaluation episodes",
+            "eval_violation_rate": "per seed: mean violation rate over its evaluation episodes",
+            "spread": "n, mean, std and " + CI_KIND,
+            "comparisons": "a vs b on each statistic: difference mean(a) - mean(b) over per-seed values, "
+            "the 95% Welch interval of the difference, Welch's t-test (t, Welch-Satterthwaite df, two-sided p), "
+            "n_a and n_b seeds; null where a side has fewer than 2 seeds",
+        },
+        "seq": snap.seq,
+        "methods": out,
+        "comparisons": comparisons,
+    }
