@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from typing import Annotated, Any
 
 import typer
@@ -17,8 +18,9 @@ from rich.console import Console
 from service.core.settings import Settings
 
 app = typer.Typer(help="casrl: Context-Aware Safe RL, as a library and an experiment service", add_completion=False, no_args_is_help=True)
-#: progress, notes and errors (stderr); results go to stdout
-console = Console(stderr=True)
+#: progress, notes and errors (stderr); results go to stdout.  Not a terminal (a log
+#: file, a pipe): lines are never wrapped at 80 columns
+console = Console(stderr=True) if sys.stderr.isatty() else Console(stderr=True, width=10_000)
 #: loggers that say one line per request, per job or per start-up step
 NOISY = ("alembic", "httpx", "uvicorn.access", "rq.worker", "rq.queue", "rq.job")
 VERBOSE_ENV = "CASRL_VERBOSE"
@@ -57,6 +59,4 @@ def api_client(api_url: str | None, api_key: str | None) -> Any:
 
 def out_console() -> Console:
     """stdout: as wide as the terminal, or unlimited when piped (a table is never cut to 80 columns)."""
-    import sys
-
     return Console() if sys.stdout.isatty() else Console(width=10_000, soft_wrap=False)
