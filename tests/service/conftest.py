@@ -80,6 +80,10 @@ def _truncate(database: Database) -> None:
                 s.execute(text(f"DELETE FROM {t}"))
         else:
             s.execute(text(f"TRUNCATE {', '.join(TABLES)} CASCADE"))
+            # the session's one schema keeps its identity (so its queue namespace), but the
+            # artifact root an earlier test's API adopted is that test's: forget it, or a
+            # later test's worker (another tmp_path) refuses to serve this store
+            s.execute(text("UPDATE store_identity SET artifact_url = NULL"))
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
