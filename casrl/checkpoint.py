@@ -13,7 +13,12 @@ import tempfile
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-_NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
+#: a checkpoint's file name, ``ckpt-000012.pt`` (the episode count it resumes at); every store uses it
+CHECKPOINT_NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
+
+
+def checkpoint_file(episode: int) -> str:
+    return f"ckpt-{int(episode):06d}.pt"
 
 
 @runtime_checkable
@@ -50,7 +55,7 @@ class DirectoryCheckpointStore:
     def _existing(self) -> list[tuple[int, Path]]:
         found = []
         for p in self.dir.iterdir():
-            m = _NAME.match(p.name)
+            m = CHECKPOINT_NAME.match(p.name)
             if m:
                 found.append((int(m.group(1)), p))
         return sorted(found)
@@ -61,7 +66,7 @@ class DirectoryCheckpointStore:
             fh.write(blob)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, self.dir / f"ckpt-{episode:06d}.pt")
+        os.replace(tmp, self.dir / checkpoint_file(episode))
         for _, old in self._existing()[: -self.keep]:
             old.unlink(missing_ok=True)
 

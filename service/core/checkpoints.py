@@ -8,20 +8,14 @@ store's temporary-name-then-move, so ``latest()`` never sees a torn blob.
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Callable, Iterator, Sequence
 
+from casrl.checkpoint import CHECKPOINT_NAME, checkpoint_file
 from service.core.artifacts import ArtifactStore, safe_component
 from service.core.fencing import Superseded
 
 log = logging.getLogger(__name__)
 
-#: a checkpoint's file name, ``ckpt-000012.pt`` (the episode count it resumes at)
-CHECKPOINT_NAME = re.compile(r"^ckpt-(\d{6,})\.pt$")
-
-
-def checkpoint_file(episode: int) -> str:
-    return f"ckpt-{int(episode):06d}.pt"
 
 
 class FsspecCheckpointStore:
