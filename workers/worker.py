@@ -84,7 +84,13 @@ def guarded_fork() -> int:
 
 
 class CasrlWorker(Worker):
+    #: set on SIGTERM/SIGINT: RQ records a stop only when busy (an idle worker just leaves its
+    #: loop), so without this flag the supervisor below would take an idle stop for a lost
+    #: Redis and start a new incarnation
+    stop_signalled = False
+
     def request_stop(self, signum: int, frame: FrameType | None) -> None:
+        self.stop_signalled = True
         horse = self.horse_pid
         if horse:
             log.warning("worker %s: signal %s, asking job in horse %s to checkpoint and requeue", self.name, signum, horse)
@@ -215,7 +221,7 @@ def start_worker(
                 worked = bool(worker.work(burst=burst, max_jobs=max_jobs, logging_level=_rq_level())) or worked
             except RedisError:
                 log.warning("worker %s: Redis failed during the work loop", worker.name, exc_info=True)
-            if burst or max_jobs is not None or worker._stop_requested:
+            if burst or max_jobs is not None or worker._stop_requested or worker.stop_signalled:
                 return worked
             if not _reconnect(worker, redis):
                 return worked

@@ -152,6 +152,20 @@ def test_sigterm_checkpoints_and_requeues(wsettings: Settings) -> None:
     assert_metrics_exactly_once(wsettings, job_id, expected_episodes(10, **overrides))
 
 
+def test_sigterm_stops_an_idle_worker_at_once(wsettings: Settings) -> None:
+    """An idle worker's stop is not a lost Redis: it exits instead of starting a new incarnation."""
+    from svc_helpers import read_log
+
+    worker = start_worker(wsettings, "--no-reaper")
+    try:
+        wait_until(lambda: "listening on" in read_log(worker), timeout=60, what="the worker to listen")
+        worker.send_signal(signal.SIGTERM)
+        assert worker.wait(timeout=20) == 0
+    finally:
+        log = stop_process(worker)
+    assert "resuming" not in log, log
+
+
 def test_cancel_stops_a_running_job_and_keeps_what_it_wrote(wsettings: Settings) -> None:
     [job_id] = submit(wsettings, episodes=30, **{"env.episode_steps": 25})
     worker = start_worker(wsettings, "--burst")
