@@ -20,7 +20,7 @@ Conventions, stated once:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -63,23 +63,29 @@ def t_cdf_central(t: float, df: int) -> float:
     return s * total
 
 
-@lru_cache(maxsize=1024)
-def t_critical(df: int, level: float = CI_LEVEL) -> float:
-    """The two-sided critical value t with P(|T| <= t) = level (bisection on the exact CDF)."""
+def central_quantile(central: Callable[[float], float], level: float) -> float:
+    """The ``t >= 0`` with ``central(t) = level``, by bisection, for an increasing ``central``
+    probability P(|T| <= t); the one inversion both the band and the Welch interval use."""
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
     lo, hi = 0.0, 1.0
-    while t_cdf_central(hi, df) < level:
+    while central(hi) < level:
         hi *= 2.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if t_cdf_central(mid, df) < level:
+        if central(mid) < level:
             lo = mid
         else:
             hi = mid
         if hi - lo < 1e-12 * max(1.0, hi):
             break
     return 0.5 * (lo + hi)
+
+
+@lru_cache(maxsize=1024)
+def t_critical(df: int, level: float = CI_LEVEL) -> float:
+    """The two-sided critical value t with P(|T| <= t) = level (bisection on the exact CDF)."""
+    return central_quantile(lambda t: t_cdf_central(t, df), level)
 
 
 # ----------------------------------------------------------------------------- one set of seeds

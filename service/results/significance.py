@@ -21,7 +21,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
-from service.results.aggregate import CI_LEVEL
+from service.results.aggregate import CI_LEVEL, central_quantile
 
 _EPS = 1e-15
 _TINY = 1e-300
@@ -76,22 +76,8 @@ def t_two_sided_p(t: float, df: float) -> float:
 
 
 def t_quantile_two_sided(df: float, level: float = CI_LEVEL) -> float:
-    """The t with P(|T| <= t) = level, by bisection on :func:`t_two_sided_p`."""
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
-    alpha = 1.0 - level
-    lo, hi = 0.0, 1.0
-    while t_two_sided_p(hi, df) > alpha:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if t_two_sided_p(mid, df) > alpha:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-12 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
+    """The t with P(|T| <= t) = level, for any real ``df`` (Welch's), by bisection on :func:`t_two_sided_p`."""
+    return central_quantile(lambda t: 1.0 - t_two_sided_p(t, df), level)
 
 
 @dataclass(frozen=True)
