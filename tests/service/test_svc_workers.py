@@ -154,11 +154,14 @@ def test_sigterm_checkpoints_and_requeues(wsettings: Settings) -> None:
 
 def test_sigterm_stops_an_idle_worker_at_once(wsettings: Settings) -> None:
     """An idle worker's stop is not a lost Redis: it exits instead of starting a new incarnation."""
-    from svc_helpers import read_log
+    from redis import Redis
 
-    worker = start_worker(wsettings, "--no-reaper")
+    name = f"idle-stop-{os.getpid()}"
+    worker = start_worker(wsettings, "--no-reaper", "--name", name)
+    redis = Redis.from_url(wsettings.redis_url)
     try:
-        wait_until(lambda: "listening on" in read_log(worker), timeout=60, what="the worker to listen")
+        # RQ marks a worker idle only inside its loop, after it installed its signal handlers
+        wait_until(lambda: redis.hget(f"rq:worker:{name}", "state") == b"idle", timeout=60, what="the worker's loop")
         worker.send_signal(signal.SIGTERM)
         assert worker.wait(timeout=20) == 0
     finally:
