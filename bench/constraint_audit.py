@@ -33,6 +33,7 @@ from casrl import RunSpec
 from casrl.buffer import Episode
 from casrl.checkpoint import DirectoryCheckpointStore
 from casrl.envs.cartpole_swingup import rk4_step
+from casrl.planning.rollout import sample_trajectories
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
 
@@ -92,8 +93,6 @@ def main() -> None:
             with torch.no_grad():
                 step = m.learned_step(m.context())
                 roll_layout = m.planner.layout.with_pop(args.candidates)
-                from casrl.planning.rollout import sample_trajectories
-
                 roll = sample_trajectories(torch.as_tensor(obs), torch.as_tensor(seqs), task, step, roll_layout, True,
                                            generator=m.dev_gen)
             for name, unsafe in (("learned", roll.unsafe), ("prior", roll.prior_unsafe)):

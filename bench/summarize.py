@@ -19,9 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-#: two-sided 95 % Student-t quantiles by degrees of freedom (n - 1 seeds)
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+from service.results.aggregate import spread
 
 
 def per_seed(path: Path, phase: str, metric: str) -> float | None:
@@ -47,16 +45,15 @@ def main() -> None:
         out[phase] = {}
         for metric in args.metrics:
             seeds = [v for v in (per_seed(r, phase, metric) for r in args.runs) if v is not None]
-            out[phase][metric] = {
-                "n": len(seeds),
-                "mean": round(float(np.mean(seeds)), 4) if seeds else None,
-                "std": round(float(np.std(seeds, ddof=1)), 4) if len(seeds) > 1 else None,
+            st = spread(seeds)  # the service's own mean, sample std and Student-t band over seeds
+            out[phase][metric] = m = {
+                "n": st.n,
+                "mean": None if st.mean is None else round(st.mean, 4),
+                "std": None if st.std is None else round(st.std, 4),
                 "per_seed": [round(v, 4) for v in seeds],
             }
-            m = out[phase][metric]
-            if m["std"] is not None:
-                half = T95.get(m["n"] - 1, 1.96) * m["std"] / math.sqrt(m["n"])
-                m["ci95"] = [round(m["mean"] - half, 4), round(m["mean"] + half, 4)]
+            if st.ci_low is not None:
+                m["ci95"] = [round(st.ci_low, 4), round(st.ci_high, 4)]
             print(f"{phase:12s} {metric:15s} n={m['n']} mean={m['mean']} std={m['std']} ci95={m.get('ci95')} seeds={m['per_seed']}")
     print(json.dumps(out))
 

@@ -98,6 +98,8 @@ class ModelBasedMethod(ContextRecorder, Method):
         if m < n:
             blocks.append((m, n, pc.prior_propagation, self.planner.layout.prior_per))
         norm = self.h.out_norm
+        if all(b[2] == "member_mean" for b in blocks):  # the study preset: no noise, no averaging, no cat
+            return mean * norm.std + norm.mean
         if all(b[2] == "sampled" for b in blocks) and not pc.common_random_numbers:
             eps = torch.randn(mean.shape, generator=self.dev_gen, device=mean.device)
             # mean + exp(logvar / 2) * eps, de-standardised: the same ops in the same order as
