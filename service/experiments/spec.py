@@ -273,12 +273,17 @@ class ExperimentSpec(BaseModel):
         return out
 
     def expand(self) -> list[RunSpec]:
-        """One ``casrl.RunSpec`` per (env, method, seed), in a stable order: the jobs' contract."""
+        """One ``casrl.RunSpec`` per (env, method, seed), in a stable order: the jobs' contract.
+
+        Seed-major (every method at seed 0, then every method at seed 1, ...), because jobs are
+        queued in this order: a study stopped part-way then holds complete method comparisons
+        at fewer seeds rather than some methods at every seed and others at none.
+        """
         runs = []
         for env in self.envs:
-            for method in self.methods:
-                overrides = self.run_overrides(method)
-                for seed in self.seed_list:
+            for seed in self.seed_list:
+                for method in self.methods:
+                    overrides = self.run_overrides(method)
                     runs.append(
                         RunSpec(
                             env=env,
