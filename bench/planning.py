@@ -37,6 +37,7 @@ from casrl.run import resolve_config
 #: (class, method, component) timed by the breakdown; leaf calls only, so no overlap
 COMPONENTS = [
     (PlanningEnsemble, "__call__", "h_pass"),
+    (PlanningEnsemble, "deltas", "h_pass"),  # the mean-only snapshot (no block samples h's noise)
     (PlanningDecoder, "queries", "g_query"),
     (PlanningDecoder, "attend", "g_attention"),
     (PlanningDecoder, "head", "g_decoder"),

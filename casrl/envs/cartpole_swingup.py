@@ -372,8 +372,14 @@ class CartPoleTask(TaskSpec):
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """``[x, xd, cos th, sin th, thd]``: continuous in the angle, for the models."""
         obs = self._float(obs)
-        th = obs[..., 2]
-        return torch.stack([obs[..., 0], obs[..., 1], torch.cos(th), torch.sin(th), obs[..., 3]], dim=-1)
+        th = obs[..., 2:3]
+        return torch.cat([obs[..., :2], torch.cos(th), torch.sin(th), obs[..., 3:]], dim=-1)
+
+    def model_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """``[features(obs), act]`` in one ``cat`` (the planner builds it ~60 times per control step)."""
+        obs = self._float(obs)
+        th = obs[..., 2:3]
+        return torch.cat([obs[..., :2], torch.cos(th), torch.sin(th), obs[..., 3:], act], dim=-1)
 
     def reward(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         next_obs = self._float(next_obs)
@@ -393,8 +399,6 @@ class CartPoleTask(TaskSpec):
 
     def unsafe(self, obs: torch.Tensor) -> torch.Tensor:
         """``theta`` outside ``[-10 deg, 225 deg]``, compared in the observation's dtype."""
-        obs = self._float(obs)
-        th = obs[..., 2]
-        lo = torch.tensor(THETA_MIN, dtype=th.dtype, device=th.device)
-        hi = torch.tensor(THETA_MAX, dtype=th.dtype, device=th.device)
-        return (th < lo) | (th > hi)
+        th = self._float(obs)[..., 2]
+        # a Python scalar takes the tensor's dtype in a comparison (it does not promote), as the env's check does
+        return (th < THETA_MIN) | (th > THETA_MAX)

@@ -55,6 +55,10 @@ class TaskSpec(ABC):
         """Model-input encoding of a state (e.g. an angle as cos/sin). Identity by default."""
         return obs
 
+    def model_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The dynamics models' input ``[features(obs), act]``; a task may build it in fewer ops."""
+        return torch.cat([self.features(obs), act], -1)
+
     @abstractmethod
     def reward(self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
         """The reward the planner optimises, on predicted states; shape ``(...)``."""

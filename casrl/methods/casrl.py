@@ -115,30 +115,40 @@ class CASRL(ModelBasedMethod):
         z_all = z_all.view(E, 1 if crn else max(pops), per, -1)
         noise = self.cfg.anp.sample_noise and pc.learned_propagation == "sampled"
         std = self.h.out_norm.std
-        view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
-        decode = self.g.planning_decoder(ctx, z_all.reshape(-1, z_all.shape[-1]), self.planner.compute_dtype)
+        view = self.planning_view()
+        z_flat = z_all.reshape(-1, z_all.shape[-1])
+        # without noise only g's mean residual is used: the decoder returns it in raw units (no sigma head)
+        decode = self.g.planning_decoder(ctx, z_flat, self.planner.compute_dtype, out_scale=None if noise else std)
+        # the decoder's first layer on z is one row per particle: computed once, fanned out per population
+        zb_all = None if decode.generic else decode.z_bias(z_flat).view(*z_all.shape[:3], -1)
         z_rows: dict[int, torch.Tensor] = {}
 
         def rows_z(m: int) -> torch.Tensor:
-            """z for ``E * m`` learned rows (member-major, then candidate, then particle)."""
+            """z (or, on the fast path, its decoder bias) for ``E * m`` learned rows (member-major, then candidate, then particle)."""
             if m not in z_rows:
                 pop = m // per
-                z = z_all.expand(E, pop, per, -1) if crn else z_all[:, :pop]
+                src = z_all if zb_all is None else zb_all
+                z = src.expand(E, pop, per, -1) if crn else src[:, :pop]
                 z_rows[m] = z.reshape(E * m, -1).to(self.planner.compute_dtype)
             return z_rows[m]
 
-        def add_residual(nxt: torch.Tensor, resid: torch.Tensor, sigma: torch.Tensor, m: int) -> torch.Tensor:
+        def decode_rows(x: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+            return decode(x, rows_z(m)) if zb_all is None else decode(x, zb=rows_z(m))
+
+        def add_residual(nxt: torch.Tensor, resid: torch.Tensor, sigma: torch.Tensor | None, m: int) -> torch.Tensor:
             resid = resid.view(E, m, -1)
             if noise:
                 resid = resid + sigma.view(E, m, -1) * self.noise_like(resid, per)
-            nxt[:, :m] += resid * std
+                nxt[:, :m].add_(resid * std)  # add_ on the view: `+=` would copy it back onto itself
+            else:
+                nxt[:, :m].add_(resid)  # already in raw units (out_scale)
             return nxt
 
         def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
             nxt, xn = self.ensemble_step(both, act, view, m)
             if nxt is both:  # untrained h returns its input: do not write into the caller's state
                 nxt = both.clone()
-            resid, sigma = decode(xn[:, :m].reshape(E * m, -1), rows_z(m))
+            resid, sigma = decode_rows(xn[:, :m].reshape(E * m, -1), m)
             return add_residual(nxt, resid, sigma, m)
 
         def first(obs0: torch.Tensor, act0: torch.Tensor, lay, with_prior: bool) -> torch.Tensor:
@@ -148,12 +158,11 @@ class CASRL(ModelBasedMethod):
             nxt = self.first_ensemble_step(obs0, x0, lay, with_prior, view)
             m = lay.rows
             xd = x0.to(decode.dtype)
-            att = decode.attention(xd) if not decode.generic else None
             fan = lambda t: t[None, :, None].expand(E, lay.pop, per, t.shape[-1]).reshape(E * m, -1)  # noqa: E731
-            if att is None:
+            if decode.generic:
                 resid, sigma = decode(fan(x0), rows_z(m))
             else:
-                resid, sigma = decode.head(fan(att), fan(xd), rows_z(m))
+                resid, sigma = decode.head(fan(decode.attention(xd)), fan(xd), zb=rows_z(m))
             return add_residual(nxt, resid, sigma, m)
 
         return JointStep(step, first if pc.first_step_once else None)

@@ -58,7 +58,7 @@ class ModelBasedMethod(ContextRecorder, Method):
 
     # ---- model inputs -------------------------------------------------------------
     def model_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.task.features(obs), act], -1)
+        return self.task.model_input(obs, act)
 
     def h_mean_next(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Ensemble-mean prediction of the next state (raw units)."""
@@ -86,8 +86,34 @@ class ModelBasedMethod(ContextRecorder, Method):
         xn = self.h.in_norm.normalize(self.model_input(states, acts))
         if not self.h_trained:
             return states, xn
+        if view is not None and view.deltas_only:
+            return states + self.combine_deltas(view.deltas(xn), learned_rows), xn
         mean, logvar = (view or self.h.forward_normalized)(xn)
         return states + self.propagate(mean, logvar, learned_rows), xn
+
+    def planning_view(self) -> PlanningEnsemble | None:
+        """h's snapshot for one control step (None while h is untrained).
+
+        When no rollout block samples h's noise, the snapshot keeps only the mean head with
+        the de-standardisation folded in: no log-variance, no bounds, no noise per step.
+        """
+        if not self.h_trained:
+            return None
+        pc = self.cfg.planner
+        sampled = "sampled" in (pc.learned_propagation, pc.prior_propagation)
+        return self.h.planning_view(self.planner.compute_dtype, deltas_only=not sampled)
+
+    def combine_deltas(self, delta: torch.Tensor, learned_rows: int | None) -> torch.Tensor:
+        """Raw per-member state changes -> each block's propagation (member_mean or ensemble_mean, no noise)."""
+        pc = self.cfg.planner
+        n = delta.shape[1]
+        m = n if learned_rows is None else learned_rows
+        modes = [(0, m, pc.learned_propagation)] + ([(m, n, pc.prior_propagation)] if m < n else [])
+        if all(mode == "member_mean" for *_, mode in modes):
+            return delta
+        parts = [delta[:, a:b].mean(0, keepdim=True).expand(delta.shape[0], b - a, -1) if mode == "ensemble_mean"
+                 else delta[:, a:b] for a, b, mode in modes]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
     def propagate(self, mean: torch.Tensor, logvar: torch.Tensor, learned_rows: int | None) -> torch.Tensor:
         """Standardised member outputs -> raw state changes, block by block (see :meth:`ensemble_step`)."""
@@ -140,15 +166,20 @@ class ModelBasedMethod(ContextRecorder, Method):
         rows = layout.rows + (layout.prior_rows if with_prior else 0)
         if not self.h_trained:
             return obs0.expand(E, rows, -1).clone()
-        mean, logvar = (view or self.h.forward_normalized)(x0.expand(E, pop, -1))
         pers = [layout.learned_per] + ([layout.prior_per] if with_prior else [])
-        fan = [torch.cat([x.repeat_interleave(k, 1) for k in pers], 1) if len(pers) > 1 else x.repeat_interleave(pers[0], 1)
-               for x in (mean, logvar)]
-        return obs0 + self.propagate(fan[0], fan[1], layout.rows if with_prior else None)
+
+        def fan(x: torch.Tensor) -> torch.Tensor:  # (E, pop, .) -> every block's rows
+            return torch.cat([x.repeat_interleave(k, 1) for k in pers], 1) if len(pers) > 1 else x.repeat_interleave(pers[0], 1)
+
+        learned_rows = layout.rows if with_prior else None
+        if view is not None and view.deltas_only:
+            return obs0 + self.combine_deltas(fan(view.deltas(x0.expand(E, pop, -1))), learned_rows)
+        mean, logvar = (view or self.h.forward_normalized)(x0.expand(E, pop, -1))
+        return obs0 + self.propagate(fan(mean), fan(logvar), learned_rows)
 
     def h_step(self) -> StepFn:
         """The ensemble alone, on learned and prior rows together (:class:`JointStep`)."""
-        view = self.h.planning_view(self.planner.compute_dtype) if self.h_trained else None
+        view = self.planning_view()
 
         def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
             return self.ensemble_step(both, act, view, m)[0]

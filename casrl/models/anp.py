@@ -289,9 +289,11 @@ class ANP(nn.Module):
         mean, raw = out.chunk(2, dim=-1)
         return mean, _SIGMA_FLOOR + (1 - _SIGMA_FLOOR) * F.softplus(raw)
 
-    def planning_decoder(self, ctx: ANPContext, z: Tensor, dtype: torch.dtype = torch.float32) -> PlanningDecoder:
+    def planning_decoder(
+        self, ctx: ANPContext, z: Tensor, dtype: torch.dtype = torch.float32, out_scale: Tensor | None = None
+    ) -> PlanningDecoder:
         """``decode`` against one fixed context and fixed per-row z, specialised for the planner."""
-        return PlanningDecoder(self, ctx, z, dtype)
+        return PlanningDecoder(self, ctx, z, dtype, out_scale)
 
     # ------------------------------------------------------------------ objectives
     def elbo_loss(
@@ -386,11 +388,17 @@ class PlanningDecoder:
 
     Everything that depends only on the context or on z is done once here instead of
     at every call: the per-head keys and values get the extra columns that fold the
-    softmax shift and denominator into the two attention matmuls, and the weights are
-    cast to the compute dtype once.  In bf16 the linear maps that only feed another
+    softmax shift and denominator into the two attention matmuls, the weights are cast
+    to the compute dtype and transposed once, and the linear maps that only feed another
     linear map are folded (``w_q`` into the query MLP's last layer, ``w_o`` into the
-    decoder's first), and each layer is one fused matmul + bias + ReLU kernel.  In
-    float32 the layers are the very ops of ``decode`` (``nn.Linear``, in-place ReLU).
+    decoder's first).  The decoder's first layer is split by its inputs ``[r, z, x]``:
+    the z part plus the bias is one row per latent (:meth:`z_bias`, once per control
+    step), so a call does no ``cat`` and no matmul over z.  In bf16 each later layer is
+    one fused matmul + bias + ReLU kernel.  Float32 results equal ``decode`` to rounding.
+
+    With ``out_scale`` the planner asks for the mean residual only, in the units
+    ``out_scale`` gives (h's state-change std): the last layer keeps its mean columns
+    scaled by it, and the sigma head is never computed.
 
     The cross-attention runs per head in a (keys x rows) layout, where both matmuls
     are cheaper for MKL than in the (rows x keys) layout (~2x for the second one), in
@@ -399,10 +407,12 @@ class PlanningDecoder:
     contexts).  Contexts with a batch or a mask fall back to :meth:`ANP.decode`.
 
     ``__call__(x)`` takes the ``(N, x_dim)`` rows whose z were given and returns float32
-    ``(N, y_dim)`` mean and sigma.
+    ``(N, y_dim)`` mean and sigma (sigma None with ``out_scale``).
     """
 
-    def __init__(self, model: ANP, ctx: ANPContext, z: Tensor, dtype: torch.dtype) -> None:
+    def __init__(
+        self, model: ANP, ctx: ANPContext, z: Tensor, dtype: torch.dtype, out_scale: Tensor | None = None
+    ) -> None:
         self.model, self.ctx, self.dtype = model, ctx, dtype
         if z.dim() == 3:
             if z.shape[0] != 1:
@@ -410,33 +420,34 @@ class PlanningDecoder:
             z = z[0]
         self.rows = z.shape[0]
         self.generic = ctx.batch_size != 1 or ctx.mask is not None
+        self.out_scale = out_scale
         if self.generic:
             self.z = z
             return
         device = z.device
         fused = fused_linear_available(dtype, device)
-        fold = dtype != torch.float32
         heads = model.heads
         with torch.no_grad():
             query = _linear_chain(model.query_mlp)
             wq, bq = model.w_q.weight.detach(), model.w_q.bias.detach()
-            if fold:  # w_q(W x + b) = (Wq W) x + (Wq b + bq): one layer fewer
-                w, b, act = query[-1]
-                assert act == "none", "the query MLP ends in a linear layer"
-                query[-1] = (wq @ w, wq @ b + bq if b is not None else bq, act)
-            else:
-                query.append((wq, bq, "none"))
+            w, b, act = query[-1]  # w_q(W x + b) = (Wq W) x + (Wq b + bq): one layer fewer
+            assert act == "none", "the query MLP ends in a linear layer"
+            query[-1] = (wq @ w, wq @ b + bq if b is not None else bq, act)
             dec = _linear_chain(model.decoder)
-            wo = model.w_o.weight.detach()
-            if fold:  # decoder L1 on [w_o att, z, x] = L1' on [att, z, x]
-                w, b, act = dec[0]
-                d = model.det_dim
-                dec[0] = (torch.cat([w[:, :d] @ wo, w[:, d:]], 1), b, act)
-                self.w_o = None
-            else:
-                self.w_o = wo
+            w, b, act = dec[0]
+            assert act == "relu" and b is not None, "the decoder starts with Linear + ReLU"
+            d, lat = model.det_dim, model.latent_dim
+            w_att = w[:, :d] @ model.w_o.weight.detach()  # L1 on [w_o att, z, x] = L1' on [att, z, x]
+            self.dec0_att = w_att.t().contiguous().to(dtype)  # (H * dv, hidden)
+            self.dec0_z = w[:, d : d + lat].t().contiguous().to(dtype)
+            self.dec0_x = w[:, d + lat :].t().contiguous().to(dtype)
+            self.dec0_b = b.to(dtype)
+            if out_scale is not None:  # mean columns only, in out_scale's units
+                w, b, act = dec[-1]
+                y = model.y_dim
+                dec[-1] = (w[:y] * out_scale.to(w)[:, None], None if b is None else b[:y] * out_scale.to(b), act)
             self.query = self._cast(query, fused)
-            self.dec = self._cast(dec, fused)
+            self.dec = self._cast(dec[1:], fused)
             self.z = z.to(dtype)
             if not ctx.empty:
                 k, v = ctx.keys[0].float(), ctx.values[0].float()  # (H, Nc, dk)
@@ -447,17 +458,29 @@ class PlanningDecoder:
                 self.block = max(1, _BLOCK_SCORES // (heads * k.shape[1]))
 
     def _cast(self, chain, fused: bool) -> list[tuple[Tensor, Tensor | None, str, bool]]:
+        """(out, in) weights -> the compute dtype: kept (out, in) for the fused kernel, else transposed for ``addmm``."""
         out = []
         for w, b, act in chain:
-            bias = None if b is None else (b.float().contiguous() if fused else b.to(self.dtype))
-            out.append((w.to(self.dtype).contiguous(), bias, act, fused))
+            if fused:
+                out.append((w.to(self.dtype).contiguous(), None if b is None else b.float().contiguous(), act, True))
+            else:
+                out.append((w.t().contiguous().to(self.dtype), None if b is None else b.to(self.dtype), act, False))
         return out
 
     @staticmethod
     def _run(x: Tensor, chain) -> Tensor:
         for w, b, act, fused in chain:
-            x = linear_act(x, w, b, act, fused)
+            if fused:
+                x = linear_act(x, w, b, act, True)
+                continue
+            x = torch.addmm(b, x, w) if b is not None else x @ w
+            if act == "relu":
+                x.relu_()
         return x
+
+    def z_bias(self, z: Tensor) -> Tensor:
+        """The decoder's first layer on the latents alone, plus its bias: ``(N, hidden)`` for ``(N, latent)`` z."""
+        return torch.addmm(self.dec0_b, z.to(self.dtype), self.dec0_z)
 
     def queries(self, x: Tensor) -> Tensor:
         """Compute-dtype rows -> float32 ``(N, H * dk)`` attention queries (query MLP, ``w_q``)."""
@@ -488,12 +511,22 @@ class PlanningDecoder:
         att = out[:, :dk] / out[:, dk:].clamp_min(1e-30)  # (H, dv, N)
         return att.permute(2, 0, 1).reshape(n, heads * dk)
 
-    def head(self, att: Tensor, x: Tensor, z: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Attention outputs and compute-dtype rows -> float32 mean and sigma (decoder MLP)."""
-        att = att.to(self.dtype)
-        z = self.z if z is None else z.to(self.dtype)
-        r = att if self.w_o is None else F.linear(att, self.w_o)
-        mean, raw = split_last(self._run(torch.cat([r, z, x], -1), self.dec), 2)
+    def head(
+        self, att: Tensor, x: Tensor, z: Tensor | None = None, zb: Tensor | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        """Attention outputs and compute-dtype rows -> float32 mean and sigma (decoder MLP).
+
+        ``zb``: the rows' :meth:`z_bias` (a caller that reuses latents computes it once), else
+        it is computed from ``z`` (default: the rows' z given at construction).
+        """
+        if zb is None:
+            zb = self.z_bias(self.z if z is None else z)
+        h = torch.addmm(zb, x, self.dec0_x)
+        h.addmm_(att.to(self.dtype), self.dec0_att).relu_()
+        out = self._run(h, self.dec)
+        if self.out_scale is not None:
+            return out.float(), None
+        mean, raw = split_last(out, 2)
         return mean, F.softplus(raw).mul_(1 - _SIGMA_FLOOR).add_(_SIGMA_FLOOR)
 
     def attention(self, xd: Tensor) -> Tensor:
@@ -503,13 +536,17 @@ class PlanningDecoder:
         return self.attend(self.queries(xd))
 
     @torch.no_grad()
-    def __call__(self, x: Tensor, z: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``z``: one latent per row, overriding the rows' z given at construction."""
-        if z is None and x.shape[0] != self.rows:
+    def __call__(self, x: Tensor, z: Tensor | None = None, zb: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """``z`` (or its :meth:`z_bias` ``zb``): one latent per row, overriding the rows' z given at construction."""
+        if z is None and zb is None and x.shape[0] != self.rows:
             raise ValueError(f"expected {self.rows} rows, got {x.shape[0]}")
         if self.generic:
+            if zb is not None:
+                raise ValueError("a batched or masked context decodes through ANP.decode: pass z, not zb")
             zz = self.z if z is None else z
             mean, sigma = self.model.decode(self.ctx, x[None], zz[None])
+            if self.out_scale is not None:
+                return mean[0] * self.out_scale, None
             return mean[0], sigma[0]
         xd = x.to(self.dtype)
-        return self.head(self.attention(xd), xd, z)
+        return self.head(self.attention(xd), xd, z, zb)

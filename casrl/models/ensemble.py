@@ -128,9 +128,9 @@ class GaussianEnsemble(nn.Module):
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
 
-    def planning_view(self, dtype: torch.dtype = torch.float32) -> PlanningEnsemble:
+    def planning_view(self, dtype: torch.dtype = torch.float32, deltas_only: bool = False) -> PlanningEnsemble:
         """A frozen copy of the weights in ``dtype`` for the planner's hot path (see :class:`PlanningEnsemble`)."""
-        return PlanningEnsemble(self, dtype)
+        return PlanningEnsemble(self, dtype, deltas_only)
 
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw ``(E, N, in)`` (or ``(N, in)``, shared by all members) -> raw mean, variance."""
@@ -228,29 +228,36 @@ class PlanningEnsemble:
     follow later training: build a new one after the weights change.
     """
 
-    def __init__(self, model: GaussianEnsemble, dtype: torch.dtype) -> None:
+    def __init__(self, model: GaussianEnsemble, dtype: torch.dtype, deltas_only: bool = False) -> None:
         self.members, self.out_dim, self.dtype = model.members, model.out_dim, dtype
+        #: a planner that never samples h's noise needs only the means: the head then keeps only its mean
+        #: columns, with the output de-standardisation folded into them (:meth:`deltas`)
+        self.deltas_only = deltas_only
         act_fn = model.act
         self.act = {F.silu: "silu", F.relu: "relu"}.get(act_fn, None)  # type: ignore[arg-type]
         self._act_fn = act_fn
         device = model.head.weight.device
         self.fused = fused_linear_available(dtype, device) and self.act is not None
-        layers = [*model.layers, model.head]
         with torch.no_grad():
+            head_w, head_b = model.head.weight.detach(), model.head.bias.detach()  # (E, H, 2D), (E, 1, 2D)
+            if deltas_only:  # delta = mean * std + mu = h @ (W * std) + (b * std + mu)
+                d, norm = self.out_dim, model.out_norm
+                head_w = head_w[..., :d] * norm.std
+                head_b = head_b[..., :d] * norm.std + norm.mean
+            pairs = [(lin.weight.detach(), lin.bias.detach()) for lin in model.layers] + [(head_w, head_b)]
             if self.fused:
                 # per member (out, in) weights; fp32 biases are added to the fp32 accumulator
                 self.per_member = [
-                    [(lin.weight[e].detach().t().contiguous().to(dtype), lin.bias[e, 0].detach().float().contiguous())
-                     for lin in layers]
+                    [(w[e].t().contiguous().to(dtype), b[e, 0].float().contiguous()) for w, b in pairs]
                     for e in range(self.members)
                 ]
             else:
-                self.stacked = [(l.weight.detach().to(dtype), l.bias.detach().to(dtype)) for l in layers]
+                self.stacked = [(w.to(dtype).contiguous(), b.to(dtype).contiguous()) for w, b in pairs]
             self.max_logvar = model.max_logvar.detach().clone()
             self.min_logvar = model.min_logvar.detach().clone()
 
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x``: ``(E, N, in)`` standardised (any float dtype) -> float32 standardised mean, log-variance."""
+    def _outputs(self, x: torch.Tensor) -> torch.Tensor:
+        """The head's raw outputs for ``(E, N, in)`` standardised rows, in the compute dtype."""
         if self.fused:
             outs = []
             for layers, xe in zip(self.per_member, x.to(self.dtype).unbind(0)):
@@ -258,20 +265,30 @@ class PlanningEnsemble:
                 for w, b in layers[:-1]:
                     h = linear_act(h, w, b, self.act, True)  # type: ignore[arg-type]
                 outs.append(linear_act(h, *layers[-1], "none", True))
-            out = torch.stack(outs)
-        else:
-            h = x.to(self.dtype)
-            for w, b in self.stacked[:-1]:
-                h = torch.baddbmm(b, h, w)
-                if self.act == "silu":
-                    F.silu(h, inplace=True)
-                elif self.act == "relu":
-                    h.relu_()
-                else:
-                    h = self._act_fn(h)
-            w, b = self.stacked[-1]
-            out = torch.baddbmm(b, h, w)
-        return self.bound_logvar(out)
+            return torch.stack(outs)
+        h = x.to(self.dtype)
+        for w, b in self.stacked[:-1]:
+            h = torch.baddbmm(b, h, w)
+            if self.act == "silu":
+                F.silu(h, inplace=True)
+            elif self.act == "relu":
+                h.relu_()
+            else:
+                h = self._act_fn(h)
+        w, b = self.stacked[-1]
+        return torch.baddbmm(b, h, w)
+
+    def deltas(self, x: torch.Tensor) -> torch.Tensor:
+        """``(E, N, in)`` standardised rows -> float32 raw state changes (each member's mean); ``deltas_only`` views."""
+        if not self.deltas_only:
+            raise RuntimeError("this planning view keeps the log-variance head: build it with deltas_only=True")
+        return self._outputs(x).float()
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x``: ``(E, N, in)`` standardised (any float dtype) -> float32 standardised mean, log-variance."""
+        if self.deltas_only:
+            raise RuntimeError("a deltas_only planning view has no log-variance: call deltas()")
+        return self.bound_logvar(self._outputs(x))
 
     def bound_logvar(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # one copy into two contiguous halves: elementwise ops on (..., 4)-wide slices of
