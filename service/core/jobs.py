@@ -90,8 +90,9 @@ def job_row(
     }
 
 
-def _delivery(job: Job) -> Delivery:
-    return Delivery(job_id=job.id, attempt=job.attempt, queue=job.queue, timeout_s=job.timeout_s)
+def _delivery(job: Job, resume: bool = False) -> Delivery:
+    """``resume``: the service's own recovery of started work, which goes to the front of its queue."""
+    return Delivery(job_id=job.id, attempt=job.attempt, queue=job.queue, timeout_s=job.timeout_s, at_front=resume)
 
 
 
@@ -268,7 +269,7 @@ def requeue(
     job = session.get(Job, job_id)
     assert job is not None
     _status_event(session, job, "queued", reason=reason, lost=lost)
-    return _delivery(job)
+    return _delivery(job, resume=True)
 
 
 def running_on(session: Session, worker: str) -> list[tuple[str, int]]:
@@ -313,7 +314,7 @@ def redeliver(session: Session, job_id: str, attempt: int) -> Delivery | None:
     if job is None:
         return None
     _status_event(session, job, "queued", reason="redelivered: queue entry missing")
-    return _delivery(job)
+    return _delivery(job, resume=True)
 
 
 def cancel_job(session: Session, job_id: str) -> tuple[Job, list[tuple[str, int]]]:

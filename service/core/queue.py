@@ -111,6 +111,9 @@ class Delivery:
     attempt: int
     queue: str
     timeout_s: int
+    #: recovered work (a lost or released job, a vanished queue entry) resumes before jobs not yet
+    #: started, so an interrupted study keeps finishing its jobs in submission (seed-major) order
+    at_front: bool = False
 
 
 class JobQueue:
@@ -148,6 +151,8 @@ class JobQueue:
         n = 0
         for name, items in by_queue.items():
             q = self.queue(name)
+            # front entries are pushed one by one onto the head: reversed, they keep their given order
+            ordered = [d for d in reversed(items) if d.at_front] + [d for d in items if not d.at_front]
             datas = [
                 Queue.prepare_data(
                     JOB_FUNC,
@@ -157,8 +162,9 @@ class JobQueue:
                     result_ttl=self.settings.result_ttl_s,
                     failure_ttl=max(self.settings.result_ttl_s, 24 * 3600),
                     description=f"casrl job {d.job_id} attempt {d.attempt}",
+                    at_front=d.at_front,
                 )
-                for d in items
+                for d in ordered
             ]
             for start in range(0, len(datas), 1000):
                 q.enqueue_many(datas[start : start + 1000])

@@ -52,6 +52,29 @@ def test_a_silent_running_job_is_requeued_once(database: Database, settings: Set
     assert f"{a}-a2" in q.job_ids
 
 
+def test_recovered_work_resumes_before_jobs_not_yet_started(database: Database, settings: Settings) -> None:
+    """A lost job goes to the head of its queue, so a study finishes its jobs in submission order."""
+    a, b, c = setup(database, settings, seeds=3)  # queued a, b, c
+    with database.write() as s:
+        t.claim(s, a, 1, "dead-worker")
+    q = rq_queue(settings)
+    q.remove(f"{a}-a1")  # the dead worker had dequeued it
+    assert q.job_ids == [f"{b}-a1", f"{c}-a1"]
+    age(database, a, settings.reaper_timeout_s + 1)
+    assert reap_once(database, JobQueue.from_settings(settings), settings).lost == [a]
+    assert q.job_ids == [f"{a}-a2", f"{b}-a1", f"{c}-a1"]
+
+
+def test_several_redelivered_jobs_keep_their_order_at_the_front(database: Database, settings: Settings) -> None:
+    a, b, c = setup(database, settings, seeds=3)
+    connect(settings.redis_url).flushdb()  # Redis restarted without persistence
+    [new] = setup(database, settings, seeds=1)  # a later submission, enqueued on the fresh Redis
+    for job_id, seconds in ((a, 30), (b, 20), (c, 10)):
+        age(database, job_id, settings.reaper_timeout_s + seconds, "enqueued_at")
+    assert reap_once(database, JobQueue.from_settings(settings), settings).redelivered == [a, b, c]
+    assert rq_queue(settings).job_ids == [f"{a}-a2", f"{b}-a2", f"{c}-a2", f"{new}-a1"]
+
+
 def test_jobs_lost_by_redis_are_redelivered_from_the_database(database: Database, settings: Settings) -> None:
     a, b = setup(database, settings)
     connect(settings.redis_url).flushdb()  # Redis restarted without persistence
