@@ -3,11 +3,13 @@
 # 20 adaptive episodes and the same planner for all.
 #   casrl up --workers 2 --submit examples/paper-feeding.yaml      (or: casrl submit ... --wait)
 # Submitting it again runs only what is missing (docs/service.md, "Resubmission").
-# Budget: 3 methods x 3 seeds = 9 jobs; per job the preset's pre-training + 20 adaptive
-# + 15 evaluation episodes. A feeding control step costs seconds at the reference planner
-# (docs/results.md): measure one job's wall time before sizing the run.
+# Budget: 3 methods x 3 seeds = 9 jobs; per job 15 pre-training + 20 adaptive + 10 evaluation
+# episodes of 200 steps. Measured: a CASRL control step at the study preset costs 237 ms on a
+# 2-core AVX-512 host without AMX (about 50 s of planning per episode), so a job takes about
+# 35-40 minutes of one core and the 9 jobs about 3 hours on 2 workers.
 # Evaluation grid: the forward head speed a_f at 5 values over its whole T_adapt range
-# [-1, 1] deg/s, crossed with a_theta at 3 (claim C3: violations at high a_f vs low a_f).
+# [-1, 1] deg/s, at the middle a_theta, 2 episodes per cell (claim C3: violations at high
+# a_f vs low a_f); a_theta is held at its centre to keep the evaluation to 10 episodes.
 name: paper-feeding
 env: feeding
 methods:
@@ -19,6 +21,6 @@ seeds: 3
 preset: study
 overrides:
   adapt_episodes: 20
-grid: {size: {a_f: 5, a_theta: 3}, episodes_per_cell: 1}
+grid: {size: {a_f: 5, a_theta: 1}, episodes_per_cell: 2}
 resources: {device: cpu, threads: 1}
 priority: normal
