@@ -87,7 +87,7 @@ def main() -> None:
         action = m.act(obs, "eval")
         if t % args.every == 0:
             region = next((k for k, v in task.regions(torch.as_tensor(obs)).items() if bool(v)), "other")
-            plan = m.planner.cem._warm.numpy()  # the sequence just chosen
+            plan = m.planner.cem.warm.numpy()  # the sequence just chosen
             seqs = np.clip(plan[None] + rng.normal(0, 0.5, (args.candidates, H, 1)), -1, 1).astype(np.float32)
             truth = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
             with torch.no_grad():

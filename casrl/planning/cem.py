@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -97,6 +98,30 @@ def colored_noise(
     return x.transpose(1, 2).contiguous()
 
 
+@dataclass
+class _Search:
+    """The sampling distribution and the best sequence so far, refitted to each iteration's elites."""
+
+    mean: torch.Tensor
+    var: torch.Tensor
+    best_seq: torch.Tensor
+    best_val: float = -float("inf")
+
+    def __post_init__(self) -> None:
+        self.elites = self.mean[None]
+
+    def refit(self, samples: torch.Tensor, values: torch.Tensor, elites: int, smoothing: float) -> None:
+        top_val, top_idx = torch.topk(values, elites)
+        if float(top_val[0]) > self.best_val:
+            self.best_val, self.best_seq = float(top_val[0]), samples[top_idx[0]].clone()
+        self.elites = samples[top_idx]
+        self.mean = smoothing * self.mean + (1 - smoothing) * self.elites.mean(0)
+        self.var = smoothing * self.var + (1 - smoothing) * self.elites.var(0, unbiased=False)
+
+    def chosen(self, execute: str) -> torch.Tensor:
+        return self.best_seq if execute == "best" else self.elites.mean(0)
+
+
 class CEM:
     """Both optimisers behind one interface (``optimize``, ``reset``, ``state_dict``)."""
 
@@ -131,38 +156,29 @@ class CEM:
             return self._optimize_icem(score)
         return self._optimize_cem(score)
 
+    def _search(self) -> _Search:
+        mean = self._initial_mean()
+        return _Search(mean, self.init_var.expand_as(mean).clone(), mean)
+
     def _optimize_cem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
-        mean = self._initial_mean()
-        var = self.init_var.expand_as(mean).clone()
-        best_seq, best_val = mean, -float("inf")
-        elites = mean[None]
+        s = self._search()
         a = cfg.truncation
         for _ in range(cfg.iterations):
             if cfg.clip_variance_to_bounds:
-                room = torch.minimum(mean - self.low, self.high - mean).clamp_min(0.0)
-                var = torch.minimum(var, (room / a) ** 2)
-            noise = torch.empty((cfg.population, *mean.shape), device=mean.device)
+                room = torch.minimum(s.mean - self.low, self.high - s.mean).clamp_min(0.0)
+                s.var = torch.minimum(s.var, (room / a) ** 2)
+            noise = torch.empty((cfg.population, *s.mean.shape), device=s.mean.device)
             torch.nn.init.trunc_normal_(noise, 0.0, 1.0, -a, a, generator=self.generator)
-            samples = mean + var.sqrt() * noise
-            values = score(samples)
-            top_val, top_idx = torch.topk(values, cfg.elites)
-            if float(top_val[0]) > best_val:
-                best_val, best_seq = float(top_val[0]), samples[top_idx[0]].clone()
-            elites = samples[top_idx]
-            mean = cfg.smoothing * mean + (1 - cfg.smoothing) * elites.mean(0)
-            var = cfg.smoothing * var + (1 - cfg.smoothing) * elites.var(0, unbiased=False)
-        chosen = best_seq if cfg.execute == "best" else elites.mean(0)
-        self._warm = chosen
-        return chosen
+            samples = s.mean + s.var.sqrt() * noise
+            s.refit(samples, score(samples), cfg.elites, cfg.smoothing)
+        self._warm = s.chosen(cfg.execute)
+        return self._warm
 
     def _optimize_icem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
-        mean = self._initial_mean()
-        var = self.init_var.expand_as(mean).clone()
-        best_seq, best_val = mean, -float("inf")
+        s = self._search()
         carried: torch.Tensor | None = None
-        elites = mean[None]
         pops = cfg.populations()
         n_keep = int(round(cfg.keep_elites * cfg.elites))
         for i, pop in enumerate(pops):
@@ -172,30 +188,28 @@ class CEM:
             if carried is not None and n_keep:
                 extra.append(carried[:n_keep])
             if i > 0:
-                extra.append(best_seq[None])  # the best so far is always a candidate
+                extra.append(s.best_seq[None])  # the best so far is always a candidate
             if i == len(pops) - 1 and cfg.add_mean:
-                extra.append(mean[None])
-            fixed = torch.cat(extra) if extra else mean.new_zeros(0, *mean.shape)
+                extra.append(s.mean[None])
+            fixed = torch.cat(extra) if extra else s.mean.new_zeros(0, *s.mean.shape)
             fresh = max(cfg.elites, pop - fixed.shape[0])
-            noise = colored_noise(fresh, self.horizon, mean.shape[-1], cfg.noise_beta, self.generator, mean.device)
-            samples = torch.cat([mean + var.sqrt() * noise, fixed]).clamp(self.low, self.high)
-            values = score(samples)
-            top_val, top_idx = torch.topk(values, cfg.elites)
-            if float(top_val[0]) > best_val:
-                best_val, best_seq = float(top_val[0]), samples[top_idx[0]].clone()
-            elites = samples[top_idx]
-            carried = elites
-            mean = cfg.smoothing * mean + (1 - cfg.smoothing) * elites.mean(0)
-            var = cfg.smoothing * var + (1 - cfg.smoothing) * elites.var(0, unbiased=False)
+            noise = colored_noise(fresh, self.horizon, s.mean.shape[-1], cfg.noise_beta, self.generator, s.mean.device)
+            samples = torch.cat([s.mean + s.var.sqrt() * noise, fixed]).clamp(self.low, self.high)
+            s.refit(samples, score(samples), cfg.elites, cfg.smoothing)
+            carried = s.elites
         n_shift = int(round(cfg.shift_elites * cfg.elites))
         if n_shift:
             # shifted one step; the new last action is drawn around the centre of the box
             tail = ((self.low + self.high) / 2).expand(n_shift, 1, -1)
             tail = tail + self.init_var.sqrt() * torch.randn(tail.shape, generator=self.generator, device=tail.device)
-            self._shifted = torch.cat([elites[:n_shift, 1:], tail.clamp(self.low, self.high)], 1)
-        chosen = best_seq if cfg.execute == "best" else elites.mean(0)
-        self._warm = chosen
-        return chosen
+            self._shifted = torch.cat([s.elites[:n_shift, 1:], tail.clamp(self.low, self.high)], 1)
+        self._warm = s.chosen(cfg.execute)
+        return self._warm
+
+    @property
+    def warm(self) -> torch.Tensor | None:
+        """The sequence the last optimisation chose (the next one's warm start), for diagnostics."""
+        return self._warm
 
     def state_dict(self) -> dict:
         return {"warm": self._warm, "shifted": self._shifted}
