@@ -4,6 +4,7 @@ so that this folder never shadows the real ``service`` package)."""
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -199,13 +200,32 @@ def spawn_up(cwd: Path, *args: str, **extra_env: str) -> subprocess.Popen:
                 "PYTHONPATH": os.pathsep.join([str(ROOT), str(Path(__file__).resolve().parent)])})
     env.update(extra_env)
     env = {k: v for k, v in env.items() if v != ""}
-    return spawn_logged([sys.executable, "-m", "service.cli", "up", *args], env, cwd / "up.log", cwd=cwd)
+    # its own process group: a failing test can take down the whole stack, not just `casrl up`
+    proc = spawn_logged([sys.executable, "-m", "service.cli", "up", *args], env, cwd / "up.log", cwd=cwd,
+                        start_new_session=True)
+    proc.own_group = True  # type: ignore[attr-defined]
+    return proc
 
 
 def reap(proc: subprocess.Popen) -> str:
+    """Stops a child and, when it leads its own process group (``spawn_up``), all that group.
+
+    A stack still up (the test failed part-way) gets SIGTERM first, so it stops what it
+    started; whatever is left in the group is then killed, so no worker or horse outlives
+    the test to compete with the next one for the cores.
+    """
     if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    if getattr(proc, "own_group", False):
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # the group outlives its leader while any member lives
+        except ProcessLookupError:
+            pass  # the group is already empty
     return read_log(proc)
 
 
