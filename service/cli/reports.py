@@ -7,6 +7,7 @@ app on the store itself, so a report needs no server.
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -24,6 +25,13 @@ REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
 )
 #: (file stem, endpoint) of every JSON answer a report holds
 REPORT_JSON = (("summary", "summary"), ("curves", "curves"), ("model-error", "model-error"), ("claims", "claims"))
+
+
+class Include(str, Enum):
+    """Which jobs a report reads (the results endpoints' ``include``)."""
+
+    all = "all"
+    finished = "finished"
 
 
 def _experiment_ref(ref: str) -> str:
@@ -68,6 +76,9 @@ def report(
     formats: Annotated[str, typer.Option(help="comma-separated figure formats")] = "png,svg",
     store: Annotated[bool, typer.Option("--store", help="read the store (DATABASE_URL) in this process instead of asking the API")] = False,
     database_url: Annotated[str | None, typer.Option(help="with --store: this database instead of DATABASE_URL")] = None,
+    include: Annotated[Include, typer.Option(
+        "--include", help="finished: only jobs that stored their whole schedule (a study still running); all: every job's rows",
+    )] = Include.all,
 ) -> None:
     """Save an experiment's figures (curves, heatmaps, model error), its summary and its claims table in a folder."""
     from service.cli.client import ApiError
@@ -75,7 +86,7 @@ def report(
     experiment_id = _experiment_ref(experiment)
     client = store_client(database_url) if store else api_client(api_url, api_key)
     try:
-        written = save_report(client, experiment_id, out, [f.strip() for f in formats.split(",") if f.strip()])
+        written = save_report(client, experiment_id, out, [f.strip() for f in formats.split(",") if f.strip()], include.value)
     except ApiError as exc:
         console.print(f"[red]report failed:[/red] {exc}")
         raise typer.Exit(1) from exc
@@ -84,22 +95,22 @@ def report(
     console.print(f"{len(written)} files in {out}")
 
 
-def save_report(client: Any, experiment_id: str, out: Path, formats: list[str]) -> list[Path]:
+def save_report(client: Any, experiment_id: str, out: Path, formats: list[str], include: str = "all") -> list[Path]:
     """Fetches each figure in each format, the summary, curves and claims as JSON and the claims
-    table as markdown; returns the files written."""
+    table as markdown, every one over the same jobs (``include``); returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     client.experiment(experiment_id)  # a clear 404 before anything is written
     written: list[Path] = []
     for name, endpoint in REPORT_JSON:
         path = out / f"{name}.json"
-        path.write_text(json.dumps(client.result(experiment_id, endpoint), indent=2))
+        path.write_text(json.dumps(client.result(experiment_id, endpoint, include=include), indent=2))
         written.append(path)
     path = out / "claims.md"
-    path.write_text(client.result_text(experiment_id, "claims.md"))
+    path.write_text(client.result_text(experiment_id, "claims.md", include=include))
     written.append(path)
     for stem, endpoint, query in REPORT_FIGURES:
         for fmt in formats:
-            figure = client.figure(experiment_id, endpoint, fmt, **query)
+            figure = client.figure(experiment_id, endpoint, fmt, include=include, **query)
             if isinstance(figure, str):  # e.g. no grid: that figure does not exist for this experiment
                 console.print(f"[yellow]skipped {stem}.{fmt}:[/yellow] {figure}")
                 continue

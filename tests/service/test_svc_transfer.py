@@ -192,6 +192,21 @@ def test_import_then_report_rebuilds_figures_and_claims(database: Database, sett
     assert "| cartpole | C1 |" in claims_md and "not run" in claims_md  # maml is not in this experiment
     summary = json.loads((report_dir / "summary.json").read_text())
     assert {m["method"] for m in summary["methods"]} == {"casrl", "pets"} and summary["comparisons"]
+    # a study still running: --include finished reads only the jobs that stored their whole schedule
+    from sqlalchemy import update
+
+    from service.core.models import Job
+
+    with Database.from_url(fresh).write() as s:
+        s.execute(update(Job).where(Job.experiment_id == exp_id, Job.method == "pets").values(status="cancelled"))
+    partial_dir = tmp_path / "partial"
+    r = run("report", str(export_dir), "--store", "--include", "finished", "--out", str(partial_dir), "--formats", "png",
+            DATABASE_URL=fresh)
+    assert r.returncode == 0, r.stderr
+    partial = {m["method"]: m for m in json.loads((partial_dir / "summary.json").read_text())["methods"]}
+    every = {m["method"]: m for m in summary["methods"]}
+    assert partial["pets"]["violation_rate"]["n"] == 0 < every["pets"]["violation_rate"]["n"]
+    assert 0 < partial["casrl"]["violation_rate"]["n"] <= every["casrl"]["violation_rate"]["n"]
 
 
 def test_export_and_import_over_http(database: Database, settings: Settings, target_url: str, tmp_path: Path) -> None:
