@@ -300,6 +300,26 @@ class ModelErrorMethodOut(_Open):
     )
 
 
+class CostMethodOut(BaseModel):
+    env: str
+    method: str
+    status: dict[str, int]
+    jobs_timed: int
+    core_hours: float
+    core_hours_by_phase: dict[str, float]
+    core_hours_per_job: float | None
+
+
+class CostOut(BaseModel):
+    """``GET /experiments/{id}/cost``: core-hours per method, from the episodes' measured wall times."""
+
+    experiment_id: str
+    definition: str
+    seq: int
+    core_hours: float
+    methods: list[CostMethodOut]
+
+
 class ModelErrorOut(_Open):
     experiment_id: str
     definition: str

@@ -24,7 +24,9 @@ REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
     ("model-error", "model-error", {}),
 )
 #: (file stem, endpoint) of every JSON answer a report holds
-REPORT_JSON = (("summary", "summary"), ("curves", "curves"), ("model-error", "model-error"), ("claims", "claims"))
+REPORT_JSON = (
+    ("summary", "summary"), ("curves", "curves"), ("model-error", "model-error"), ("claims", "claims"), ("cost", "cost"),
+)
 
 
 class Include(str, Enum):

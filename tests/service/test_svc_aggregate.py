@@ -241,3 +241,28 @@ def test_the_cache_follows_new_and_replayed_writes(known: tuple[Database, str, d
     assert casrl["n"][2] == 2 and casrl["mean"][2] == 5.0 and casrl["mean"][1] == 4.0  # first write wins
     assert after["methods"] == fresh["methods"] and after["seq"] == fresh["seq"] > first["seq"]
     assert by_method(run(database, curves, exp_id, cache))["casrl"]["mean"] == casrl["mean"]
+
+
+def test_cost_counts_each_stored_episode_once_times_its_threads(database: Database, settings: Settings) -> None:
+    """Core-hours from the episodes' wall_s: a replayed episode (a crash's rerun) is not counted twice."""
+    from service.results.cost import cost
+
+    spec = ExperimentSpec.model_validate({**KNOWN_SPEC, "seeds": 2, "resources": {"threads": 2}})
+    with database.write() as s:
+        exp_id = create_experiment(s, spec, settings).experiment.id
+    ids = {(j.method, j.seed): j.id for j in _jobs(database, exp_id)}
+    rec = lambda phase, ep, wall: {"phase": phase, "episode": ep, "cell": None, "params": {},  # noqa: E731
+                                   "metrics": {"return": 1.0, "wall_s": wall}}
+    with database.write() as s:
+        t.claim(s, ids[("casrl", 0)], 1, "w")
+        write_records(s, exp_id, ids[("casrl", 0)], [rec("pretrain", 0, 900.0), rec("adapt", 0, 1800.0)])
+        write_records(s, exp_id, ids[("casrl", 0)], [rec("adapt", 0, 1800.0)])  # the same episode again
+        t.claim(s, ids[("casrl", 1)], 1, "w")
+        write_records(s, exp_id, ids[("casrl", 1)], [rec("adapt", 0, 3600.0)])
+    out = by_method(run(database, cost, exp_id))
+    casrl = out["casrl"]
+    assert casrl["core_hours"] == pytest.approx(2 * (0.25 + 0.5 + 1.0))  # 2 threads per job
+    assert casrl["core_hours_by_phase"] == pytest.approx({"pretrain": 0.5, "adapt": 3.0})
+    assert casrl["jobs_timed"] == 2 and casrl["core_hours_per_job"] == pytest.approx(1.75)
+    assert out["pets"]["core_hours"] == 0.0 and out["pets"]["core_hours_per_job"] is None
+    assert by_method(run(database, cost, exp_id, include="finished"))["casrl"]["jobs_timed"] == 0

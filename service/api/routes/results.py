@@ -18,10 +18,11 @@ from casrl.run import PHASES
 from service.api.auth import require_write
 from service.api.context import ServiceContext
 from service.api.deps import EXPERIMENT_ID, ctx
-from service.api.schemas import ClaimsOut, CurvesOut, ErrorOut, HeatmapOut, ModelErrorOut, SummaryOut
+from service.api.schemas import ClaimsOut, CostOut, CurvesOut, ErrorOut, HeatmapOut, ModelErrorOut, SummaryOut
 from service.core import queries
 from service.results import claims, exports, figures, transfer
 from service.results.cache import MetricCache
+from service.results.cost import cost
 from service.results.curves import curves
 from service.results.heatmap import heatmap, parse_at
 from service.results.jobs import DEFAULT_WINDOW, NotFound, ResultError
@@ -155,6 +156,19 @@ def get_heatmap_figure(
     """Heatmaps side by side per method on one shared colour scale (PNG or SVG)."""
     payload = _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include)
     return _figure(figures.heatmap_figure(payload, fmt), fmt, f"{experiment_id}-heatmap")
+
+
+# ----------------------------------------------------------------------------- cost
+@router.get("/{experiment_id}/cost", response_model=CostOut, responses=ERRORS)
+def get_cost(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    env: EnvQ = None,
+    include: IncludeQ = "all",
+) -> dict[str, Any]:
+    """Core-hours per method (in all, per phase, per job), from every episode's measured wall time."""
+    return _run(c, cost, cache, experiment_id, env=env, include=include)
 
 
 # ----------------------------------------------------------------------------- model error, summary
