@@ -103,26 +103,29 @@ class ModelBasedMethod(ContextRecorder, Method):
         sampled = "sampled" in (pc.learned_propagation, pc.prior_propagation)
         return self.h.planning_view(self.planner.compute_dtype, deltas_only=not sampled)
 
+    def blocks(self, n: int, learned_rows: int | None) -> list[tuple[int, int, str, int]]:
+        """The row blocks of ``n`` rows as ``(start, stop, propagation, particles per candidate)``:
+        the learned block first, then the prior block when ``learned_rows < n``."""
+        pc, layout = self.cfg.planner, self.planner.layout
+        m = n if learned_rows is None else learned_rows
+        blocks = [(0, m, pc.learned_propagation, layout.learned_per)]
+        if m < n:
+            blocks.append((m, n, pc.prior_propagation, layout.prior_per))
+        return blocks
+
     def combine_deltas(self, delta: torch.Tensor, learned_rows: int | None) -> torch.Tensor:
         """Raw per-member state changes -> each block's propagation (member_mean or ensemble_mean, no noise)."""
-        pc = self.cfg.planner
-        n = delta.shape[1]
-        m = n if learned_rows is None else learned_rows
-        modes = [(0, m, pc.learned_propagation)] + ([(m, n, pc.prior_propagation)] if m < n else [])
-        if all(mode == "member_mean" for *_, mode in modes):
+        blocks = self.blocks(delta.shape[1], learned_rows)
+        if all(mode == "member_mean" for *_, mode, _ in blocks):
             return delta
         parts = [delta[:, a:b].mean(0, keepdim=True).expand(delta.shape[0], b - a, -1) if mode == "ensemble_mean"
-                 else delta[:, a:b] for a, b, mode in modes]
+                 else delta[:, a:b] for a, b, mode, _ in blocks]
         return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
     def propagate(self, mean: torch.Tensor, logvar: torch.Tensor, learned_rows: int | None) -> torch.Tensor:
         """Standardised member outputs -> raw state changes, block by block (see :meth:`ensemble_step`)."""
         pc = self.cfg.planner
-        n = mean.shape[1]
-        m = n if learned_rows is None else learned_rows
-        blocks = [(0, m, pc.learned_propagation, self.planner.layout.learned_per)]
-        if m < n:
-            blocks.append((m, n, pc.prior_propagation, self.planner.layout.prior_per))
+        blocks = self.blocks(mean.shape[1], learned_rows)
         norm = self.h.out_norm
         if all(b[2] == "member_mean" for b in blocks):  # the study preset: no noise, no averaging, no cat
             return mean * norm.std + norm.mean
