@@ -35,13 +35,15 @@ def _fitted_ensemble(activation: str = "silu", members: int = 3) -> GaussianEnse
 
 
 @pytest.mark.parametrize("activation", ["silu", "relu", "tanh"])
-def test_ensemble_view_float32_is_forward_normalized_bit_for_bit(activation):
+def test_ensemble_view_float32_is_forward_normalized_to_rounding(activation):
+    """The view's weight layout picks MKL's faster kernels, whose sums may round differently (last bits only)."""
     model = _fitted_ensemble(activation)
     x = torch.randn(3, 57, 4, generator=torch.Generator().manual_seed(2)) * 2
     with torch.no_grad():
         ref_mean, ref_logvar = model.forward_normalized(x)
         mean, logvar = model.planning_view(torch.float32)(x)
-    assert torch.equal(mean, ref_mean) and torch.equal(logvar, ref_logvar)
+    torch.testing.assert_close(mean, ref_mean, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(logvar, ref_logvar, rtol=1e-6, atol=1e-6)
     assert mean.is_contiguous() and logvar.is_contiguous()
 
 
@@ -220,7 +222,7 @@ def _reference_learned_step(m: CASRL, ctx):
     return step
 
 
-# float32: the attention is regrouped (keys x rows layout), so last-bit differences only
+# float32: the attention is regrouped (keys x rows layout) and the weights are laid out for MKL, so last-bit differences only
 @pytest.mark.parametrize("dtype,tol", [("float32", 1e-6), ("bfloat16", 0.05)])
 def test_learned_step_matches_reference_step(dtype, tol):
     m = _casrl(dtype)
@@ -241,11 +243,9 @@ def test_learned_step_matches_reference_step(dtype, tol):
     (fast_l, fast_p), (ref_l, ref_p) = outs
     torch.testing.assert_close(fast_l, ref_l, atol=tol, rtol=tol)
     torch.testing.assert_close(fast_p, ref_p, atol=tol, rtol=tol)
-    if dtype == "float32":
-        assert torch.equal(fast_p, ref_p)  # prior rows: h alone, bit for bit
 
 
-def test_h_step_float32_is_exact_and_plan_is_unchanged():
+def test_h_step_float32_matches_and_plan_is_unchanged():
     m = _casrl("float32")
     layout = m.planner.layout
     E, M = layout.members, layout.rows
@@ -260,7 +260,7 @@ def test_h_step_float32_is_exact_and_plan_is_unchanged():
         m.dev_gen.manual_seed(12)
         with torch.no_grad():
             outs.append(step(learned, None, act)[0])
-    assert torch.equal(outs[0], outs[1])
+    torch.testing.assert_close(outs[0], outs[1], atol=1e-6, rtol=1e-6)  # last bits: the view's weight layout
     # a whole control step: the fast JointStep and the straightforward StepFn pick the same action
     obs = torch.tensor([0.0, 0.1, 3.0, -0.2])
     actions = []

@@ -222,8 +222,9 @@ class PlanningEnsemble:
     Weights are cast to the compute dtype once (autocast would cast them again at every
     call), activations stay in that dtype through the hidden layers, and only the
     ``2 * out`` head outputs come back to float32 for the log-variance bounds.  In
-    float32 this is the very op sequence of :meth:`GaussianEnsemble.forward_normalized`
-    (``baddbmm`` + activation), so results are bit-identical; in bf16 on CPU each member
+    float32 this is the op sequence of :meth:`GaussianEnsemble.forward_normalized`
+    (``baddbmm`` + activation) on weights laid out for MKL's faster kernels, so results
+    are equal to rounding (last bits); in bf16 on CPU each member
     is one fused oneDNN matmul + bias + activation per layer.  The snapshot does not
     follow later training: build a new one after the weights change.
     """
@@ -252,7 +253,10 @@ class PlanningEnsemble:
                     for e in range(self.members)
                 ]
             else:
-                self.stacked = [(w.to(dtype).contiguous(), b.to(dtype).contiguous()) for w, b in pairs]
+                # (E, in, out) views of (E, out, in) memory: MKL's transposed-B path is 2-3x faster for
+                # the narrow head (out = 4 or 8) and no slower for the square layers (docs/results.md)
+                self.stacked = [(w.to(dtype).transpose(1, 2).contiguous().transpose(1, 2), b.to(dtype).contiguous())
+                                for w, b in pairs]
             self.max_logvar = model.max_logvar.detach().clone()
             self.min_logvar = model.min_logvar.detach().clone()
 

@@ -18,7 +18,7 @@ REUSE = ("kept", "resumed", "added", "in_flight", "adopted")
 def reuse_line(exp: dict[str, Any]) -> str:
     """What a (re)submission did with earlier work: ``kept 2 (finished), resumed 1, added 0``."""
     reuse = exp.get("reuse") or {}
-    labels = {"kept": "kept {} (finished)", "resumed": "resumed {} (from checkpoints)", "added": "added {}",
+    labels = {"kept": "kept {} (finished)", "resumed": "resumed {} (from their checkpoints, else from the start)", "added": "added {}",
               "in_flight": "{} still queued or running", "adopted": "adopted {} (finished elsewhere)"}
     parts = [labels[k].format(reuse[k]) for k in REUSE if k in reuse and (reuse[k] or k == "added")]
     parts += [f"{k} {v}" for k, v in reuse.items() if k not in REUSE]

@@ -34,7 +34,7 @@ def test_the_summary_table_is_not_cut_when_piped() -> None:
 
 def test_reuse_counts_are_printed() -> None:
     line = reuse_line({"reuse": {"kept": 2, "resumed": 1, "added": 0, "in_flight": 0}})
-    assert line == "kept 2 (finished), resumed 1 (from checkpoints), added 0"
+    assert line == "kept 2 (finished), resumed 1 (from their checkpoints, else from the start), added 0"
     assert reuse_line({"reuse": None}) == ""
 
 
