@@ -173,6 +173,12 @@ class CancelOut(BaseModel):
     stopping: int = Field(..., description="running jobs asked to stop")
 
 
+class PromoteOut(BaseModel):
+    id: str
+    queue: str = Field(..., description="the physical queue the job waits in")
+    promoted: bool = Field(..., description="the job is now at the head of its queue")
+
+
 class Check(BaseModel):
     ok: bool
     error: str | None = None

@@ -62,6 +62,10 @@ class ApiClient:
     def job(self, job_id: str) -> dict[str, Any]:
         return self._json(self.http.get(f"/jobs/{job_id}"))
 
+    def promote(self, job_id: str) -> dict[str, Any]:
+        """POST /jobs/{id}/promote: the queued job goes to the head of its queue."""
+        return self._json(self.http.post(f"/jobs/{job_id}/promote"))
+
     def result(self, experiment_id: str, endpoint: str, **params: Any) -> Any:
         """One results endpoint as JSON: ``summary``, ``curves``, ``heatmap``, ``model-error``, ``claims``."""
         return self._json(self.http.get(f"/experiments/{experiment_id}/{endpoint}", params=params))

@@ -44,6 +44,14 @@ PRIORITIES = ("high", "normal", "low")
 _ALIVE = {JobStatus.QUEUED, JobStatus.STARTED, JobStatus.DEFERRED, JobStatus.SCHEDULED}
 
 
+#: remove an id from a queue list and push it on the head, atomically; returns how many were removed
+_PROMOTE = """
+local n = redis.call('LREM', KEYS[1], 0, ARGV[1])
+if n > 0 then redis.call('LPUSH', KEYS[1], ARGV[1]) end
+return n
+"""
+
+
 def physical_queue(logical: str, priority: str) -> str:
     return logical if priority == "normal" else f"{logical}-{priority}"
 
@@ -170,6 +178,16 @@ class JobQueue:
                 q.enqueue_many(datas[start : start + 1000])
             n += len(items)
         return n
+
+    def promote(self, job_id: str, attempt: int, queue: str) -> bool:
+        """Moves a waiting execution to the head of its queue, so the next free worker runs it.
+
+        One Lua call (remove, then push on the head), so a worker never sees it twice or
+        not at all.  False when the id is not in the list: a worker has just taken it, or
+        Redis lost it (the reaper re-enqueues it).
+        """
+        key = self.queue(queue).key
+        return bool(self.redis.eval(_PROMOTE, 1, key, rq_job_id(job_id, attempt)))
 
     def drop(self, executions: Iterable[tuple[str, int]]) -> None:
         """Deletes queued RQ job hashes so workers skip them without forking.

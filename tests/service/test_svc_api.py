@@ -83,7 +83,7 @@ def test_writes_need_a_key_reads_do_not(client: TestClient) -> None:
     r = client.post("/experiments", json=SPEC, headers={"X-API-Key": KEY})
     assert r.status_code == 201
     exp_id, job_id = r.json()["id"], r.json()["jobs"][0]["id"]
-    for path in (f"/experiments/{exp_id}/cancel", f"/jobs/{job_id}/cancel", f"/jobs/{job_id}/retry"):
+    for path in (f"/experiments/{exp_id}/cancel", f"/jobs/{job_id}/cancel", f"/jobs/{job_id}/retry", f"/jobs/{job_id}/promote"):
         assert client.post(path).status_code == 401, path
     assert client.get(f"/experiments/{exp_id}").status_code == 200
     assert client.get(f"/jobs/{job_id}").status_code == 200
@@ -166,6 +166,49 @@ def test_cancel_and_retry(client: TestClient, api_settings: Settings) -> None:
     assert retried.status_code == 200 and retried.json()["status"] == "queued" and retried.json()["attempt"] == 2
     q = rq_queue(api_settings)
     assert f"{j1}-a2" in q.job_ids
+
+
+def test_promote_runs_a_queued_job_next(client: TestClient, api_settings: Settings) -> None:
+    exp = client.post("/experiments", json=SPEC, headers=AUTH).json()
+    a, b, c = (j["id"] for j in exp["jobs"])
+    q = rq_queue(api_settings)
+    assert q.job_ids == [f"{a}-a1", f"{b}-a1", f"{c}-a1"]
+    r = client.post(f"/jobs/{c}/promote", headers=AUTH)
+    assert r.status_code == 200 and r.json() == {"id": c, "queue": "cpu", "promoted": True}
+    assert q.job_ids == [f"{c}-a1", f"{a}-a1", f"{b}-a1"]  # moved, not copied
+    from service.core.db import Database
+
+    with Database.from_url(api_settings.resolved_database_url).write() as s:
+        t.claim(s, c, 1, "w")
+    running = client.post(f"/jobs/{c}/promote", headers=AUTH)
+    assert running.status_code == 409 and "running" in running.json()["detail"]
+    q.remove(f"{b}-a1")  # queued in the store, gone from Redis (the reaper's case)
+    gone = client.post(f"/jobs/{b}/promote", headers=AUTH)
+    assert gone.status_code == 409 and "reaper" in gone.json()["detail"]
+    assert client.post("/jobs/job_0123456789abcdef01234567/promote", headers=AUTH).status_code == 404
+
+
+def test_casrl_promote_selects_within_an_experiment(
+    client: TestClient, api_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``casrl promote -e EXP -s 2 -s 1``: the selection goes to the head in seed-major order."""
+    from typer.testing import CliRunner
+
+    from service.cli import app, jobs as cli_jobs
+    from service.cli.client import ApiClient
+
+    exp = client.post("/experiments", json={**SPEC, "methods": ["casrl", "pets"], "seeds": 3}, headers=AUTH).json()
+    api = ApiClient("http://testserver", KEY)
+    api.http = client  # the TestClient is an httpx.Client: the CLI's own client over the app
+    client.headers.update(AUTH)
+    monkeypatch.setattr(cli_jobs, "api_client", lambda url, key: api)
+    result = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-s", "2", "-s", "1", "-m", "pets"])
+    assert result.exit_code == 0, result.output
+    by_key = {(j["method"], j["seed"]): j["id"] for j in exp["jobs"]}
+    head = rq_queue(api_settings).job_ids[:2]
+    assert head == [f"{by_key['pets', 1]}-a1", f"{by_key['pets', 2]}-a1"]
+    nothing = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-m", "maml"])
+    assert nothing.exit_code == 1 and "nothing to promote" in nothing.output
 
 
 def test_unknown_ids(client: TestClient) -> None:

@@ -1,4 +1,4 @@
-"""One job: its state, its metrics, and control (cancel, retry)."""
+"""One job: its state, its metrics, and control (cancel, retry, promote)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from service.api.auth import require_write
 from service.api.context import ServiceContext
 from service.api.deps import JOB_ID, ctx, served_queues
 from service.api.routes.experiments import _drop
-from service.api.schemas import CancelOut, ErrorOut, JobOut, MetricOut, MetricPage
+from service.api.schemas import CancelOut, ErrorOut, JobOut, MetricOut, MetricPage, PromoteOut
 from service.core import jobs as transitions
 from service.core import queries
 
@@ -102,3 +102,32 @@ def retry_job(job_id: JobId, c: ServiceContext = Depends(ctx)) -> JobOut:
         job = queries.get_job(session, job_id)
     assert job is not None
     return JobOut.of(job, checkpoint_uri=_checkpoint_uri(c, job_id))
+
+
+@router.post(
+    "/{job_id}/promote",
+    response_model=PromoteOut,
+    dependencies=[Depends(require_write)],
+    responses={401: {"model": ErrorOut}, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 503: {"model": ErrorOut}},
+)
+def promote_job(job_id: JobId, c: ServiceContext = Depends(ctx)) -> PromoteOut:
+    """Move a queued job to the head of its queue: the next free worker of that queue runs it.
+
+    For running a study in the order that fits the time at hand (the cheap baselines of a
+    seed before the next expensive job, say); priorities between experiments still hold,
+    since a job only moves within its own queue.
+    """
+    with c.db.read() as session:
+        job = queries.get_job(session, job_id)
+        if job is None:
+            raise HTTPException(404, f"no job {job_id}")
+        if job.status != "queued":
+            raise HTTPException(409, f"job {job_id} is {job.status}: only a queued job can be promoted")
+        attempt, queue = job.attempt, job.queue
+    try:
+        promoted = c.queue.promote(job_id, attempt, queue)
+    except RedisError as exc:
+        raise HTTPException(503, f"Redis is unavailable: {exc}") from exc
+    if not promoted:
+        raise HTTPException(409, f"job {job_id} is not waiting in queue {queue}: a worker is taking it, or the reaper will re-enqueue it")
+    return PromoteOut(id=job_id, queue=queue, promoted=True)
