@@ -42,3 +42,20 @@ def test_one_mean_std_and_the_waiting_job() -> None:
     assert (mean_std([]), mean_std([1.0]), mean_std([1.0, 3.0, None])) == ("-", "1", "2 ± 1.4")
     assert job_state({"status": "queued", "waiting_for": "waiting for a cuda worker"}) == "queued (waiting for a cuda worker)"
     assert job_state({"status": "running", "waiting_for": None}) == "running"
+
+
+def test_a_running_job_shows_where_it_is() -> None:
+    """Stored rows may be ahead of the run (a restart without a checkpoint replays them): both are shown."""
+    from service.cli.tables import jobs_table
+
+    base = {"id": "job_1", "env": "cartpole", "method": "casrl", "seed": 1, "attempt": 2, "episodes_done": 21,
+            "episodes_total": 62, "heartbeat_at": None, "error": None, "waiting_for": None}
+    out = io.StringIO()
+    Console(file=out, width=10_000).print(jobs_table([
+        {**base, "status": "running", "current_phase": "adapt", "current_episode": 3},
+        {**base, "id": "job_2", "status": "queued", "current_phase": None, "current_episode": None},
+    ]))
+    lines = out.getvalue().splitlines()
+    assert "21/62 (at adapt 3)" in next(line for line in lines if "job_1" in line)
+    queued = next(line for line in lines if "job_2" in line)
+    assert "21/62" in queued and "(at" not in queued
