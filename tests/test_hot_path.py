@@ -1,7 +1,7 @@
 """The planner's fast paths against the straightforward computations they replace.
 
-float32 fast paths run the same ops in the same order as the reference, so they are
-checked (near-)exactly; bf16 paths are checked against float32 with bf16-sized
+float32 fast paths run the same ops as the reference on weights laid out for MKL's
+faster kernels, so they are checked to the last bits (1e-6); bf16 paths are checked against float32 with bf16-sized
 tolerances (~3 significant digits per activation).
 """
 
@@ -45,6 +45,19 @@ def test_ensemble_view_float32_is_forward_normalized_to_rounding(activation):
     torch.testing.assert_close(mean, ref_mean, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(logvar, ref_logvar, rtol=1e-6, atol=1e-6)
     assert mean.is_contiguous() and logvar.is_contiguous()
+
+
+def test_ensemble_view_is_a_snapshot():
+    """The view holds copies: training the model afterwards does not change a control step's plan midway."""
+    model = _fitted_ensemble()
+    x = torch.randn(3, 9, 4, generator=torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        view = model.planning_view(torch.float32)
+        before = view(x)
+        for p in model.parameters():
+            p.add_(1.0)
+        after = view(x)
+    assert torch.equal(before[0], after[0]) and torch.equal(before[1], after[1])
 
 
 def test_ensemble_view_bf16_is_close_to_float32():

@@ -468,7 +468,8 @@ class PlanningDecoder:
             if fused:
                 out.append((w.to(self.dtype).contiguous(), None if b is None else b.float().contiguous(), act, True))
             else:
-                out.append((w.contiguous().to(self.dtype).t(), None if b is None else b.to(self.dtype), act, False))
+                # a copy (not a view of the live weights), so the snapshot never follows later training
+                out.append((w.to(self.dtype, copy=True).contiguous().t(), None if b is None else b.to(self.dtype), act, False))
         return out
 
     @staticmethod

@@ -255,8 +255,8 @@ class PlanningEnsemble:
             else:
                 # (E, in, out) views of (E, out, in) memory: MKL's transposed-B path is 2-3x faster for
                 # the narrow head (out = 4 or 8) and no slower for the square layers (docs/results.md)
-                self.stacked = [(w.to(dtype).transpose(1, 2).contiguous().transpose(1, 2), b.to(dtype).contiguous())
-                                for w, b in pairs]
+                self.stacked = [(w.to(dtype).transpose(1, 2).clone(memory_format=torch.contiguous_format).transpose(1, 2),
+                                 b.to(dtype, copy=True).contiguous()) for w, b in pairs]
             self.max_logvar = model.max_logvar.detach().clone()
             self.min_logvar = model.min_logvar.detach().clone()
 

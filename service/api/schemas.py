@@ -174,9 +174,10 @@ class CancelOut(BaseModel):
 
 
 class PromoteOut(BaseModel):
+    """The job is now at the head of ``queue`` (any other outcome is a 409 or a 503)."""
+
     id: str
-    queue: str = Field(..., description="the physical queue the job waits in")
-    promoted: bool = Field(..., description="the job is now at the head of its queue")
+    queue: str = Field(..., description="the physical queue the job waits in, e.g. cpu or cpu-high")
 
 
 class Check(BaseModel):

@@ -9,20 +9,26 @@ import typer
 from service.cli.app import api_client, app, console
 
 
-def select_queued(jobs: list[dict[str, Any]], methods: list[str], seeds: list[int]) -> list[dict[str, Any]]:
-    """An experiment's queued jobs that match the filters, seed-major in the experiment's method order.
+def queue_order(spec: dict[str, Any]) -> dict[tuple[str, str, int], int]:
+    """(env, method, seed) -> its place in the order the experiment queued its jobs (``ExperimentSpec.expand``)."""
+    from service.experiments.spec import ExperimentSpec
 
-    That is the order the experiment queues its jobs in, so promoting a selection keeps
-    its relative order at the head of the queue.
+    return {(r.env, r.method, r.seed): i for i, r in enumerate(ExperimentSpec.model_validate(spec).expand())}
+
+
+def select_queued(
+    jobs: list[dict[str, Any]], order: dict[tuple[str, str, int], int], methods: list[str], seeds: list[int]
+) -> list[dict[str, Any]]:
+    """An experiment's queued jobs that match the filters, in the order the experiment queued them.
+
+    Promoting a selection then keeps the experiment's own order (seed-major) at the head of
+    the queue, whatever order the API lists the jobs in.
     """
-    order: dict[str, int] = {}
-    for j in jobs:
-        order.setdefault(j["method"], len(order))
     picked = [
         j for j in jobs
         if j["status"] == "queued" and (not methods or j["method"] in methods) and (not seeds or j["seed"] in seeds)
     ]
-    return sorted(picked, key=lambda j: (j["seed"], order[j["method"]], j["env"]))
+    return sorted(picked, key=lambda j: order.get((j["env"], j["method"], j["seed"]), len(order)))
 
 
 @app.command()
@@ -44,21 +50,26 @@ def promote(
     client = api_client(api_url, api_key)
     ids = list(job_ids or [])
     if experiment is not None:
-        ids += [j["id"] for j in select_queued(client.jobs(experiment), method or [], seed or [])]
+        order = queue_order(client.experiment(experiment)["spec"])
+        ids += [j["id"] for j in select_queued(client.jobs(experiment), order, method or [], seed or [])]
     elif method or seed:
         console.print("[red]--method and --seed select within an experiment: give --experiment[/red]")
         raise typer.Exit(2)
+    elif not ids:
+        console.print("[red]give job ids, or --experiment to select queued jobs[/red]")
+        raise typer.Exit(2)
+    ids = list(dict.fromkeys(ids))  # an id given and also selected moves once
     if not ids:
         console.print("no queued job matches: nothing to promote")
         raise typer.Exit(1)
-    failed = 0
+    lines: dict[str, str] = {}
     for job_id in reversed(ids):  # each goes on the head: the first given ends up first
         try:
             out = client.promote(job_id)
+            lines[job_id] = f"{job_id}: at the head of {out['queue']}"
         except ApiError as exc:
-            console.print(f"[yellow]{job_id}: not promoted[/yellow] ({exc})")
-            failed += 1
-            continue
-        console.print(f"{out['id']}: at the head of {out['queue']}")
-    if failed:
+            lines[job_id] = f"[yellow]{job_id}: not promoted[/yellow] ({exc})"
+    for job_id in ids:  # reported in the order they will run
+        console.print(lines[job_id])
+    if any("not promoted" in line for line in lines.values()):
         raise typer.Exit(1)

@@ -73,7 +73,7 @@ def jobs_table(jobs: list[dict[str, Any]]) -> Table:
         episodes = f"{j['episodes_done']}/{j['episodes_total']}" if j.get("episodes_total") else str(j["episodes_done"])
         if j["status"] == "running" and j.get("current_phase"):
             # stored rows count what any attempt wrote; a job restarted without a checkpoint replays them
-            episodes += f" (at {j['current_phase']} {j.get('current_episode', 0)})"
+            episodes += f" (last {j['current_phase']} {j.get('current_episode') or 0})"  # 0-based, as stored
         table.add_row(j["id"], j["env"], j["method"], str(j["seed"]), job_state(j), str(j["attempt"]), episodes,
                       (j.get("heartbeat_at") or "")[11:19], (j.get("error") or "")[:60])
     return table

@@ -134,7 +134,9 @@ def claim(
         session,
         update(Job)
         .where(Job.id == job_id, Job.attempt == attempt, Job.status == "queued", Job.cancel_requested.is_(False))
-        .values(status="running", worker=worker, heartbeat_at=now, started_at=now, updated_at=now, **values),
+        # the position is this execution's: a restart without a checkpoint must not show the last attempt's
+        .values(status="running", worker=worker, heartbeat_at=now, started_at=now, updated_at=now,
+                current_phase=None, current_episode=None, **values),
     )
     if job is not None:
         _status_event(session, job, "running", worker=worker)

@@ -132,6 +132,7 @@ class JobQueue:
         self.settings = settings
         self.namespace = namespace
         self._queues: dict[str, Queue] = {}
+        self._promote: Any = None
 
     @classmethod
     def from_settings(cls, settings: Settings, namespace: str | None = None) -> JobQueue:
@@ -186,8 +187,9 @@ class JobQueue:
         not at all.  False when the id is not in the list: a worker has just taken it, or
         Redis lost it (the reaper re-enqueues it).
         """
-        key = self.queue(queue).key
-        return bool(self.redis.eval(_PROMOTE, 1, key, rq_job_id(job_id, attempt)))
+        if self._promote is None:
+            self._promote = self.redis.register_script(_PROMOTE)  # EVALSHA, loaded on first use
+        return bool(self._promote(keys=[self.queue(queue).key], args=[rq_job_id(job_id, attempt)]))
 
     def drop(self, executions: Iterable[tuple[str, int]]) -> None:
         """Deletes queued RQ job hashes so workers skip them without forking.

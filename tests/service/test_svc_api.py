@@ -174,7 +174,7 @@ def test_promote_runs_a_queued_job_next(client: TestClient, api_settings: Settin
     q = rq_queue(api_settings)
     assert q.job_ids == [f"{a}-a1", f"{b}-a1", f"{c}-a1"]
     r = client.post(f"/jobs/{c}/promote", headers=AUTH)
-    assert r.status_code == 200 and r.json() == {"id": c, "queue": "cpu", "promoted": True}
+    assert r.status_code == 200 and r.json() == {"id": c, "queue": "cpu"}
     assert q.job_ids == [f"{c}-a1", f"{a}-a1", f"{b}-a1"]  # moved, not copied
     from service.core.db import Database
 
@@ -186,6 +186,12 @@ def test_promote_runs_a_queued_job_next(client: TestClient, api_settings: Settin
     gone = client.post(f"/jobs/{b}/promote", headers=AUTH)
     assert gone.status_code == 409 and "reaper" in gone.json()["detail"]
     assert client.post("/jobs/job_0123456789abcdef01234567/promote", headers=AUTH).status_code == 404
+    high = client.post("/experiments", json={**SPEC, "name": "urgent", "priority": "high"}, headers=AUTH).json()
+    h0, h1, h2 = (j["id"] for j in high["jobs"])
+    moved = client.post(f"/jobs/{h2}/promote", headers=AUTH).json()
+    assert moved == {"id": h2, "queue": "cpu-high"}  # within its own queue: priorities still hold
+    assert rq_queue(api_settings, "cpu-high").job_ids == [f"{h2}-a1", f"{h0}-a1", f"{h1}-a1"]
+    assert q.job_ids == [f"{c}-a1", f"{a}-a1"]  # the normal queue is untouched (b's entry was removed above)
 
 
 def test_casrl_promote_selects_within_an_experiment(
@@ -197,18 +203,21 @@ def test_casrl_promote_selects_within_an_experiment(
     from service.cli import app, jobs as cli_jobs
     from service.cli.client import ApiClient
 
-    exp = client.post("/experiments", json={**SPEC, "methods": ["casrl", "pets"], "seeds": 3}, headers=AUTH).json()
+    # not in alphabetical order: the selection must follow the experiment's queue, not the API's listing
+    exp = client.post("/experiments", json={**SPEC, "methods": ["pets", "maml", "casrl"], "seeds": 3}, headers=AUTH).json()
     api = ApiClient("http://testserver", KEY)
     api.http = client  # the TestClient is an httpx.Client: the CLI's own client over the app
     client.headers.update(AUTH)
     monkeypatch.setattr(cli_jobs, "api_client", lambda url, key: api)
-    result = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-s", "2", "-s", "1", "-m", "pets"])
+    result = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-s", "2", "-s", "1", "-m", "maml", "-m", "pets"])
     assert result.exit_code == 0, result.output
     by_key = {(j["method"], j["seed"]): j["id"] for j in exp["jobs"]}
-    head = rq_queue(api_settings).job_ids[:2]
-    assert head == [f"{by_key['pets', 1]}-a1", f"{by_key['pets', 2]}-a1"]
-    nothing = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-m", "maml"])
+    want = [by_key[k] for k in (("pets", 1), ("maml", 1), ("pets", 2), ("maml", 2))]  # seed-major, the spec's method order
+    assert rq_queue(api_settings).job_ids[:4] == [f"{j}-a1" for j in want]
+    assert [line.split(":")[0] for line in result.output.splitlines() if line.startswith("job_")] == want
+    nothing = CliRunner().invoke(app, ["promote", "-e", exp["id"], "-m", "sac"])
     assert nothing.exit_code == 1 and "nothing to promote" in nothing.output
+    assert CliRunner().invoke(app, ["promote"]).exit_code == 2  # neither ids nor an experiment
 
 
 def test_unknown_ids(client: TestClient) -> None:

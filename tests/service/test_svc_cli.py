@@ -56,6 +56,6 @@ def test_a_running_job_shows_where_it_is() -> None:
         {**base, "id": "job_2", "status": "queued", "current_phase": None, "current_episode": None},
     ]))
     lines = out.getvalue().splitlines()
-    assert "21/62 (at adapt 3)" in next(line for line in lines if "job_1" in line)
+    assert "21/62 (last adapt 3)" in next(line for line in lines if "job_1" in line)
     queued = next(line for line in lines if "job_2" in line)
-    assert "21/62" in queued and "(at" not in queued
+    assert "21/62" in queued and "(last" not in queued

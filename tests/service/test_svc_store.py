@@ -125,7 +125,8 @@ def test_job_lifecycle_and_fencing(database: Database, settings: Settings) -> No
             stale(s)
     planned = [("adapt", i, "") for i in range(4)]
     with database.write() as s:
-        assert t.claim(s, jid, 2, "w2") is not None
+        again = t.claim(s, jid, 2, "w2")
+        assert again is not None and again.current_phase is None  # the position is the new execution's own
     with pytest.raises(t.Incomplete), database.write() as s:  # finished only when every planned episode is stored
         t.finish(s, jid, 2, {"x": 1}, planned)
     more = [{"phase": "adapt", "episode": i, "cell": None, "params": {}, "metrics": {"return": float(i)}} for i in range(2, 4)]

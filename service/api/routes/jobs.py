@@ -130,4 +130,4 @@ def promote_job(job_id: JobId, c: ServiceContext = Depends(ctx)) -> PromoteOut:
         raise HTTPException(503, f"Redis is unavailable: {exc}") from exc
     if not promoted:
         raise HTTPException(409, f"job {job_id} is not waiting in queue {queue}: a worker is taking it, or the reaper will re-enqueue it")
-    return PromoteOut(id=job_id, queue=queue, promoted=True)
+    return PromoteOut(id=job_id, queue=queue)
