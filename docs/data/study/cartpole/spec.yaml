@@ -1,5 +1,14 @@
-name: paper-cartpole
 env: cartpole
+episodes: null
+grid:
+  axes: null
+  episodes_per_cell: 1
+  mode: grid
+  sample_episodes: null
+  size:
+    c_m: 3
+    l: 3
+    p_m: 3
 methods:
 - name: casrl
   overrides: {}
@@ -16,23 +25,14 @@ methods:
 - name: pcpo
   overrides:
     adapt_episodes: 200
-seeds: 5
-episodes: null
-preset: study
+name: paper-cartpole
 overrides:
   adapt_episodes: 20
-grid:
-  mode: grid
-  size:
-    l: 3
-    p_m: 3
-    c_m: 3
-  axes: null
-  episodes_per_cell: 1
-  sample_episodes: null
+preset: study
+priority: normal
 resources:
   device: cpu
-  threads: 1
   queue: null
+  threads: 1
   timeout_s: null
-priority: normal
+seeds: 5

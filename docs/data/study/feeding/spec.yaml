@@ -1,5 +1,13 @@
-name: paper-feeding
 env: feeding
+episodes: null
+grid:
+  axes: null
+  episodes_per_cell: 2
+  mode: grid
+  sample_episodes: null
+  size:
+    a_f: 5
+    a_theta: 1
 methods:
 - name: casrl
   overrides: {}
@@ -7,22 +15,14 @@ methods:
   overrides: {}
 - name: pets
   overrides: {}
-seeds: 3
-episodes: null
-preset: study
+name: paper-feeding
 overrides:
   adapt_episodes: 20
-grid:
-  mode: grid
-  size:
-    a_f: 5
-    a_theta: 1
-  axes: null
-  episodes_per_cell: 2
-  sample_episodes: null
+preset: study
+priority: normal
 resources:
   device: cpu
-  threads: 1
   queue: null
+  threads: 1
   timeout_s: null
-priority: normal
+seeds: 3
