@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 FORMATS = {"png": "image/png", "svg": "image/svg+xml"}
 _ORDER = ("casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo")
@@ -82,39 +83,90 @@ def _arr(values: list[float | None]) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- curves
+def _length(mean: np.ndarray) -> int:
+    """Episodes with a value: one past the last finite mean."""
+    idx = np.flatnonzero(np.isfinite(mean))
+    return int(idx[-1]) + 1 if idx.size else 0
+
+
+def plan_panel(payload: dict[str, Any]) -> dict[str, Any]:
+    """What one curves panel shows: which methods are curves and which converged lines, the axes' limits.
+
+    A method with more than twice the median budget (PCPO's 200 episodes beside 20) is
+    shown as its converged value, the mean of its last 10 % of episodes, as in the paper,
+    so the common budget keeps the whole width.  The y-limits follow the means, not the
+    bands: with n = 2 a Student-t band is ±12.7 standard errors wide and would flatten
+    every curve, so bands are clipped to the axes (``clipped`` says when).
+    """
+    series = [(m, _arr(m["mean"])) for m in payload["methods"]]
+    series = [(m, mean) for m, mean in series if np.isfinite(mean).any()]
+    if not series:
+        return {"curves": [], "converged": [], "xlim": None, "ylim": None, "clipped": False}
+    lengths = [_length(mean) for _, mean in series]
+    common = int(np.median(lengths))
+    curves, converged, shown, extent = [], [], [], []
+    for (m, mean), n_eps in zip(series, lengths):
+        if n_eps > 2 * common:
+            tail = mean[n_eps - max(1, n_eps // 10) : n_eps]
+            value = float(np.nanmean(tail))
+            converged.append((m, value, n_eps))
+            shown.append(value)
+            continue
+        curves.append((m, mean))
+        shown += mean[np.isfinite(mean)].tolist()
+        lo, hi = _arr(m["ci_low"]), _arr(m["ci_high"])
+        ok = np.isfinite(lo) & np.isfinite(hi)
+        if ok.any():
+            extent += [float(lo[ok].min()), float(hi[ok].max())]
+    low, high = min(shown), max(shown)
+    span = (high - low) or max(abs(high), 1.0)
+    ylow = -0.03 * span if low >= 0 else low - 0.25 * span  # a non-negative mean keeps its floor at 0
+    yhigh = high + 0.25 * span
+    planned = payload.get("planned_episodes")
+    xlim = (-0.5, common - 0.5) if converged else ((-0.5, planned - 0.5) if planned else None)
+    clipped = bool(extent) and (min(extent) < ylow or max(extent) > yhigh)
+    return {"curves": curves, "converged": converged, "xlim": xlim, "ylim": (ylow, yhigh), "clipped": clipped}
+
+
 def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | None = None) -> bytes:
-    """One panel per curves payload (e.g. return and violation rate), one line per method."""
+    """One panel per curves payload (e.g. return and violation rate), one line per method (:func:`plan_panel`)."""
     import matplotlib
 
     with matplotlib.rc_context(_STYLE):
-        fig = _figure(4.2 * max(1, len(panels)), 3.2)
+        fig = _figure(4.2 * max(1, len(panels)) + 2.2, 3.2)  # + room for one legend beside the panels
         axes = fig.subplots(1, max(1, len(panels)), squeeze=False)[0]
+        clipped = False
+        legend: tuple[list[Any], list[str]] | None = None
         for ax, payload in zip(axes, panels):
-            drawn = False
-            for m in payload["methods"]:
-                x = np.array(m["episodes"], dtype=float)
-                mean = _arr(m["mean"])
-                if not np.isfinite(mean).any():
-                    continue
+            plan = plan_panel(payload)
+            for m, mean in plan["curves"]:
                 c = color(m["method"])
-                n_max = max(m["n"]) if m["n"] else 0
-                ax.plot(x, mean, color=c, lw=1.6, label=f"{m['label']} (n={n_max})")
+                x = np.array(m["episodes"], dtype=float)
+                ax.plot(x, mean, color=c, lw=1.6, label=f"{m['label']} (n={max(m['n'], default=0)})")
                 lo, hi = _arr(m["ci_low"]), _arr(m["ci_high"])
                 ok = np.isfinite(lo) & np.isfinite(hi)
                 if ok.any():
                     ax.fill_between(x, np.where(ok, lo, mean), np.where(ok, hi, mean), where=ok, color=c, alpha=0.2, lw=0)
-                drawn = True
-            if not drawn:
+            for m, value, n_eps in plan["converged"]:
+                ax.axhline(value, color=color(m["method"]), lw=1.4, ls="--",
+                           label=f"{m['label']} (n={max(m['n'], default=0)}): last 10 % of {n_eps} episodes")
+            if plan["ylim"] is None:
                 _empty(ax)
             else:
-                ax.legend(frameon=False, loc="best")
+                ax.set_ylim(*plan["ylim"])
+                if legend is None:  # every panel has the same methods: one legend for the figure
+                    legend = ax.get_legend_handles_labels()
+            if plan["xlim"] is not None:
+                ax.set_xlim(*plan["xlim"])
+            clipped |= plan["clipped"]
             phase = payload.get("phase", "adapt")
             ax.set_xlabel("adaptive episode" if phase == "adapt" else f"{phase} episode")
             ax.set_ylabel(label(payload["metric"]))
-            planned = payload.get("planned_episodes")
-            if planned:
-                ax.set_xlim(-0.5, planned - 0.5)
-        fig.suptitle(title or "mean across seeds, shaded: 95% Student-t interval")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # episodes are whole
+        if legend is not None:
+            fig.legend(*legend, loc="outside right center", frameon=False)
+        band = "95% Student-t interval" + (", clipped to the axes" if clipped else "")
+        fig.suptitle(title or f"mean across seeds, shaded: {band}")
         return render(fig, fmt)
 
 

@@ -149,3 +149,28 @@ def test_the_openapi_document_lists_the_results(client: TestClient) -> None:
                  "metrics.{fmt}", "events"):
         assert f"/experiments/{{experiment_id}}/{path}" in paths, path
     assert "/" not in paths  # the dashboard is a page, not an API operation
+
+
+def test_a_curves_panel_keeps_the_common_budget_and_follows_the_means() -> None:
+    """PCPO's 200 episodes beside 20 become its converged value; an n = 2 band does not set the y-axis."""
+    from service.results.figures import plan_panel
+
+    def method(name: str, means: list[float], lo: list[float | None], hi: list[float | None]) -> dict:
+        width = 200
+        pad = [None] * (width - len(means))
+        return {"method": name, "label": name, "episodes": list(range(width)), "n": [2] * len(means),
+                "mean": means + pad, "ci_low": lo + pad, "ci_high": hi + pad}
+
+    casrl = method("casrl", [10.0, 30.0, 20.0] * 6 + [10.0, 10.0], [-900.0] * 20, [1000.0] * 20)
+    pets = method("pets", [50.0] * 20, [None] * 20, [None] * 20)
+    pcpo = method("pcpo", [0.0] * 180 + [4.0] * 20, [None] * 200, [None] * 200)
+    plan = plan_panel({"methods": [casrl, pets, pcpo], "planned_episodes": 200})
+    assert [m["method"] for m, _ in plan["curves"]] == ["casrl", "pets"]
+    assert [(m["method"], v, n) for m, v, n in plan["converged"]] == [("pcpo", 4.0, 200)]  # its last 10 %
+    assert plan["xlim"] == (-0.5, 19.5)
+    low, high = plan["ylim"]
+    assert -2.0 < low <= 0.0 and 50.0 < high < 70.0  # the means' range, not the ±1000 band
+    assert plan["clipped"]
+    alone = plan_panel({"methods": [pets], "planned_episodes": 20})
+    assert alone["converged"] == [] and alone["xlim"] == (-0.5, 19.5) and not alone["clipped"]
+    assert plan_panel({"methods": [], "planned_episodes": 20})["ylim"] is None
