@@ -247,7 +247,7 @@ def model_error_figure(payload: dict[str, Any], fmt: str = "png", title: str | N
                 ax.bar(xs + (k - 0.5) * 0.38, means, 0.38, yerr=errs, capsize=2,
                        color=[color(m["method"]) for m in methods], alpha=1.0 if k == 0 else 0.55,
                        hatch=hatch, edgecolor="black", linewidth=0.4, label="safe" if k == 0 else "unsafe")
-            ax.set_xticks(xs, [m["method"] for m in methods], rotation=20)
+            ax.set_xticks(xs, [m["method"] for m in methods], rotation=30, ha="right", rotation_mode="anchor")  # long names must not overlap
             ax.set_title(f"{phase} episodes")
             ax.set_ylabel("one-step MSE")
             ax.legend(frameon=False)
