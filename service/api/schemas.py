@@ -246,6 +246,7 @@ class CurveOut(_Open):
     seeds_used: int
     seeds_with_data: int
     complete_through: int
+    planned_episodes: int | None = Field(None, description="this method's own adaptive budget (adapt phase only)")
     status: StatusCounts
     jobs: list[JobContribution]
 

@@ -53,6 +53,9 @@ def curves(
                 "seeds_used": len(used),
                 "seeds_with_data": len(with_data),
                 "complete_through": complete_through(b.n, len(with_data)),
+                # its own budget (PCPO's 200 beside 20): figures draw a far longer one as its converged value
+                "planned_episodes": max((planned_adapt_episodes(j) for j in group.jobs), default=0) or None
+                if phase == "adapt" else None,
                 "status": counts,
                 "jobs": details,
             }

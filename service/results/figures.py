@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -84,32 +85,48 @@ def _arr(values: list[float | None]) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- curves
 def _length(mean: np.ndarray) -> int:
-    """Episodes with a value: one past the last finite mean."""
+    """One past the last finite mean: a failed seed leaves gaps, so counting values would undercount."""
     idx = np.flatnonzero(np.isfinite(mean))
     return int(idx[-1]) + 1 if idx.size else 0
 
 
-def plan_panel(payload: dict[str, Any]) -> dict[str, Any]:
-    """What one curves panel shows: which methods are curves and which converged lines, the axes' limits.
+@dataclass(frozen=True)
+class PanelPlan:
+    """What one curves panel draws (:func:`plan_panel`)."""
 
-    A method with more than twice the median budget (PCPO's 200 episodes beside 20) is
-    shown as its converged value, the mean of its last 10 % of episodes, as in the paper,
-    so the common budget keeps the whole width.  The y-limits follow the means, not the
-    bands: with n = 2 a Student-t band is ±12.7 standard errors wide and would flatten
-    every curve, so bands are clipped to the axes (``clipped`` says when).
+    curves: list[tuple[dict[str, Any], np.ndarray]]  # (method payload, means) drawn as lines with bands
+    converged: list[tuple[dict[str, Any], float, int]]  # (method payload, converged value, its budget) as dashed lines
+    xlim: tuple[float, float] | None
+    ylim: tuple[float, float] | None  # None: nothing to draw
+    clipped: bool  # some band reaches beyond ylim
+
+
+def plan_panel(payload: dict[str, Any]) -> PanelPlan:
+    """Which methods are curves and which converged lines, and the axes' limits.
+
+    A method whose budget is more than twice the others' (PCPO's 200 adaptive episodes
+    beside 20) is shown as its converged value, the mean of its last 10 % of episodes,
+    as in the paper, so the common budget keeps the whole width.  Budgets are the
+    planned ones (``planned_episodes`` per method), so a running experiment whose
+    stored episodes differ does not flip a method; the lower median of them is the
+    common budget, so two methods, one long, still split.  The y-limits follow the
+    means, not the bands: with n = 2 a Student-t band is ±12.7 standard errors wide
+    and would flatten every curve, so bands are clipped to the axes.
     """
     series = [(m, _arr(m["mean"])) for m in payload["methods"]]
     series = [(m, mean) for m, mean in series if np.isfinite(mean).any()]
     if not series:
-        return {"curves": [], "converged": [], "xlim": None, "ylim": None, "clipped": False}
-    lengths = [_length(mean) for _, mean in series]
-    common = int(np.median(lengths))
+        planned = payload.get("planned_episodes")
+        return PanelPlan([], [], (-0.5, planned - 0.5) if planned else None, None, False)
+    budgets = [int(m.get("planned_episodes") or _length(mean)) for m, mean in series]
+    common = sorted(budgets)[(len(budgets) - 1) // 2]
     curves, converged, shown, extent = [], [], [], []
-    for (m, mean), n_eps in zip(series, lengths):
-        if n_eps > 2 * common:
+    for (m, mean), budget in zip(series, budgets):
+        if budget > 2 * common:
+            n_eps = _length(mean)
             tail = mean[n_eps - max(1, n_eps // 10) : n_eps]
             value = float(np.nanmean(tail))
-            converged.append((m, value, n_eps))
+            converged.append((m, value, budget))
             shown.append(value)
             continue
         curves.append((m, mean))
@@ -120,12 +137,17 @@ def plan_panel(payload: dict[str, Any]) -> dict[str, Any]:
             extent += [float(lo[ok].min()), float(hi[ok].max())]
     low, high = min(shown), max(shown)
     span = (high - low) or max(abs(high), 1.0)
-    ylow = -0.03 * span if low >= 0 else low - 0.25 * span  # a non-negative mean keeps its floor at 0
+    # a non-negative quantity near 0 (returns, rates, errors) keeps its floor at 0
+    ylow = -0.03 * span if 0 <= low < span else low - 0.25 * span
     yhigh = high + 0.25 * span
-    planned = payload.get("planned_episodes")
-    xlim = (-0.5, common - 0.5) if converged else ((-0.5, planned - 0.5) if planned else None)
+    if converged:  # the widest budget among the curves
+        right = max(b for (m, _), b in zip(series, budgets) if b <= 2 * common)
+        xlim: tuple[float, float] | None = (-0.5, right - 0.5)
+    else:
+        planned = payload.get("planned_episodes")
+        xlim = (-0.5, planned - 0.5) if planned else None
     clipped = bool(extent) and (min(extent) < ylow or max(extent) > yhigh)
-    return {"curves": curves, "converged": converged, "xlim": xlim, "ylim": (ylow, yhigh), "clipped": clipped}
+    return PanelPlan(curves, converged, xlim, (ylow, yhigh), clipped)
 
 
 def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | None = None) -> bytes:
@@ -136,10 +158,10 @@ def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | N
         fig = _figure(4.2 * max(1, len(panels)) + 2.2, 3.2)  # + room for one legend beside the panels
         axes = fig.subplots(1, max(1, len(panels)), squeeze=False)[0]
         clipped = False
-        legend: tuple[list[Any], list[str]] | None = None
+        legend: dict[str, Any] = {}  # label -> handle, over every panel (a method may lack a metric)
         for ax, payload in zip(axes, panels):
             plan = plan_panel(payload)
-            for m, mean in plan["curves"]:
+            for m, mean in plan.curves:
                 c = color(m["method"])
                 x = np.array(m["episodes"], dtype=float)
                 ax.plot(x, mean, color=c, lw=1.6, label=f"{m['label']} (n={max(m['n'], default=0)})")
@@ -147,24 +169,24 @@ def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | N
                 ok = np.isfinite(lo) & np.isfinite(hi)
                 if ok.any():
                     ax.fill_between(x, np.where(ok, lo, mean), np.where(ok, hi, mean), where=ok, color=c, alpha=0.2, lw=0)
-            for m, value, n_eps in plan["converged"]:
+            for m, value, budget in plan.converged:
                 ax.axhline(value, color=color(m["method"]), lw=1.4, ls="--",
-                           label=f"{m['label']} (n={max(m['n'], default=0)}): last 10 % of {n_eps} episodes")
-            if plan["ylim"] is None:
+                           label=f"{m['label']} (n={max(m['n'], default=0)}): last 10 % of {budget} episodes")
+            if plan.ylim is None:
                 _empty(ax)
             else:
-                ax.set_ylim(*plan["ylim"])
-                if legend is None:  # every panel has the same methods: one legend for the figure
-                    legend = ax.get_legend_handles_labels()
-            if plan["xlim"] is not None:
-                ax.set_xlim(*plan["xlim"])
-            clipped |= plan["clipped"]
+                ax.set_ylim(*plan.ylim)
+                for handle, text in zip(*ax.get_legend_handles_labels()):
+                    legend.setdefault(text, handle)
+            if plan.xlim is not None:
+                ax.set_xlim(*plan.xlim)
+            clipped |= plan.clipped
             phase = payload.get("phase", "adapt")
             ax.set_xlabel("adaptive episode" if phase == "adapt" else f"{phase} episode")
             ax.set_ylabel(label(payload["metric"]))
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # episodes are whole
-        if legend is not None:
-            fig.legend(*legend, loc="outside right center", frameon=False)
+        if legend:
+            fig.legend(list(legend.values()), list(legend), loc="outside right center", frameon=False)
         band = "95% Student-t interval" + (", clipped to the axes" if clipped else "")
         fig.suptitle(title or f"mean across seeds, shaded: {band}")
         return render(fig, fmt)

@@ -7,6 +7,7 @@ import io
 import json
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -151,26 +152,53 @@ def test_the_openapi_document_lists_the_results(client: TestClient) -> None:
     assert "/" not in paths  # the dashboard is a page, not an API operation
 
 
+def _curve(name: str, means: list[float], band: float | None = None, planned: int | None = None, width: int = 200) -> dict[str, Any]:
+    pad = [None] * (width - len(means))
+    lo = [None if band is None else v - band for v in means]
+    hi = [None if band is None else v + band for v in means]
+    return {"method": name, "label": name, "episodes": list(range(width)), "n": [2] * len(means),
+            "mean": means + pad, "ci_low": lo + pad, "ci_high": hi + pad, "planned_episodes": planned}
+
+
 def test_a_curves_panel_keeps_the_common_budget_and_follows_the_means() -> None:
     """PCPO's 200 episodes beside 20 become its converged value; an n = 2 band does not set the y-axis."""
     from service.results.figures import plan_panel
 
-    def method(name: str, means: list[float], lo: list[float | None], hi: list[float | None]) -> dict:
-        width = 200
-        pad = [None] * (width - len(means))
-        return {"method": name, "label": name, "episodes": list(range(width)), "n": [2] * len(means),
-                "mean": means + pad, "ci_low": lo + pad, "ci_high": hi + pad}
-
-    casrl = method("casrl", [10.0, 30.0, 20.0] * 6 + [10.0, 10.0], [-900.0] * 20, [1000.0] * 20)
-    pets = method("pets", [50.0] * 20, [None] * 20, [None] * 20)
-    pcpo = method("pcpo", [0.0] * 180 + [4.0] * 20, [None] * 200, [None] * 200)
+    casrl = _curve("casrl", [10.0, 30.0, 20.0] * 6 + [10.0, 10.0], band=950.0, planned=20)
+    pets = _curve("pets", [50.0] * 20, planned=20)
+    pcpo = _curve("pcpo", [0.0] * 180 + [4.0] * 20, planned=200)
     plan = plan_panel({"methods": [casrl, pets, pcpo], "planned_episodes": 200})
-    assert [m["method"] for m, _ in plan["curves"]] == ["casrl", "pets"]
-    assert [(m["method"], v, n) for m, v, n in plan["converged"]] == [("pcpo", 4.0, 200)]  # its last 10 %
-    assert plan["xlim"] == (-0.5, 19.5)
-    low, high = plan["ylim"]
-    assert -2.0 < low <= 0.0 and 50.0 < high < 70.0  # the means' range, not the ±1000 band
-    assert plan["clipped"]
+    assert [m["method"] for m, _ in plan.curves] == ["casrl", "pets"]
+    assert [(m["method"], v, n) for m, v, n in plan.converged] == [("pcpo", 4.0, 200)]  # its last 10 %
+    assert plan.xlim == (-0.5, 19.5)
+    low, high = plan.ylim
+    assert -2.0 < low <= 0.0 and 50.0 < high < 70.0  # the means' range, not the ±950 band
+    assert plan.clipped
+    # two methods, one long: the lower median still splits them
+    two = plan_panel({"methods": [casrl, pcpo], "planned_episodes": 200})
+    assert [m["method"] for m, *_ in two.converged] == ["pcpo"] and two.xlim == (-0.5, 19.5)
+    # running: PETS finished its 20 while CASRL has stored 3; planned budgets decide, not stored lengths
+    running = plan_panel({"methods": [_curve("casrl", [1.0, 2.0, 3.0], planned=20), pets, _curve("maml", [1.0] * 5, planned=20)],
+                          "planned_episodes": 20})
+    assert running.converged == [] and running.xlim == (-0.5, 19.5)
+    # a method between 1x and 2x the common budget stays a curve and stays in view
+    mid = plan_panel({"methods": [pets, pets, _curve("x", [1.0] * 35, planned=35), pcpo], "planned_episodes": 200})
+    assert [m["method"] for m, *_ in mid.converged] == ["pcpo"] and mid.xlim == (-0.5, 34.5)
     alone = plan_panel({"methods": [pets], "planned_episodes": 20})
-    assert alone["converged"] == [] and alone["xlim"] == (-0.5, 19.5) and not alone["clipped"]
-    assert plan_panel({"methods": [], "planned_episodes": 20})["ylim"] is None
+    assert alone.converged == [] and alone.xlim == (-0.5, 19.5) and not alone.clipped
+    flat = plan_panel({"methods": [_curve("casrl", [-3.0] * 20, planned=20)], "planned_episodes": 20})
+    assert flat.ylim[0] < -3.0 < flat.ylim[1]  # a constant negative metric still gets an axis around it
+    far = plan_panel({"methods": [_curve("casrl", [1000.0, 1001.0] * 10, planned=20)], "planned_episodes": 20})
+    assert far.ylim[0] > 900.0  # far from 0, the floor is not pinned at 0
+    assert plan_panel({"methods": [], "planned_episodes": 20}).ylim is None
+
+
+def test_the_curves_legend_names_every_method_of_every_panel() -> None:
+    """A method without a value in the first panel (PCPO has no model error) is still in the legend."""
+    from service.results.figures import curves_figure
+
+    first = {"metric": "mse_unsafe", "phase": "adapt", "methods": [_curve("casrl", [0.1] * 20, planned=20)], "planned_episodes": 20}
+    second = {"metric": "return", "phase": "adapt", "planned_episodes": 200,
+              "methods": [_curve("casrl", [5.0] * 20, planned=20), _curve("pcpo", [3.0] * 200, planned=200)]}
+    svg = curves_figure([first, second], "svg").decode()
+    assert "pcpo (n=2): last 10 % of 200 episodes" in svg and "casrl (n=2)" in svg

@@ -193,33 +193,31 @@ function experimentView(root, id) {
     );
   }
 
-  // episodes with a value: one past the last non-null mean
+  // episodes with a value: one past the last non-null mean (a failed seed leaves gaps)
   function curveLength(m) { let k = -1; m.mean.forEach((v, i) => { if (v !== null) k = i; }); return k + 1; }
-
-  function median(xs) {
-    const s = xs.slice().sort((a, b) => a - b), h = s.length / 2;
-    return s.length % 2 ? s[(s.length - 1) / 2] : (s[h - 1] + s[h]) / 2;
-  }
 
   function renderCurves(c) {
     const traces = [];
-    // as in the figures (figures.plan_panel): a method with more than twice the median budget
-    // (PCPO's 200 episodes beside 20) is its converged value, so the common budget keeps the width
-    const lengths = c.methods.map(curveLength).filter((n) => n > 0);
-    const common = lengths.length ? Math.floor(median(lengths)) : 0;
-    let converged = false;
+    // as in the figures (figures.plan_panel): a method whose planned budget is more than twice the
+    // lower median of the budgets (PCPO's 200 episodes beside 20) is its converged value
+    const drawn = c.methods.filter((m) => curveLength(m) > 0);
+    const budget = (m) => m.planned_episodes || curveLength(m);
+    const sorted = drawn.map(budget).sort((a, b) => a - b);
+    const common = sorted.length ? sorted[Math.floor((sorted.length - 1) / 2)] : 0;
+    let converged = false, right = 0;
     for (const m of c.methods) {
       const col = color(m.method);
       const len = curveLength(m);
-      if (common && len > 2 * common) {
+      if (len && budget(m) > 2 * common) {
         const tail = m.mean.slice(len - Math.max(1, Math.floor(len / 10)), len).filter((v) => v !== null);
         const value = tail.reduce((a, b) => a + b, 0) / tail.length;
         traces.push({ x: [-0.5, common - 0.5], y: [value, value], type: "scatter", mode: "lines",
-          name: `${m.method} (n≤${Math.max(0, ...m.n)}): last 10% of ${len} episodes`, legendgroup: m.method,
+          name: `${m.method} (n≤${Math.max(0, ...m.n)}): last 10% of ${budget(m)} episodes`, legendgroup: m.method,
           line: { color: col, width: 2, dash: "dash" }, hovertemplate: `converged %{y:.4g}<extra>${m.method}</extra>` });
         converged = true;
         continue;
       }
+      if (len) right = Math.max(right, budget(m));
       const xs = [], lo = [], hi = [];
       m.episodes.forEach((x, i) => { if (m.ci_low[i] !== null && m.ci_high[i] !== null) { xs.push(x); lo.push(m.ci_low[i]); hi.push(m.ci_high[i]); } });
       if (xs.length) {
@@ -236,9 +234,9 @@ function experimentView(root, id) {
     const shown = traces.filter((t) => t.fill !== "toself").flatMap((t) => t.y).filter((v) => v !== null && Number.isFinite(v));
     if (shown.length) {
       const low = Math.min(...shown), high = Math.max(...shown), range = (high - low) || Math.max(Math.abs(high), 1);
-      layout.yaxis.range = [low >= 0 ? -0.03 * range : low - 0.25 * range, high + 0.25 * range];
+      layout.yaxis.range = [low >= 0 && low < range ? -0.03 * range : low - 0.25 * range, high + 0.25 * range];
     }
-    const span = converged ? common : c.planned_episodes;
+    const span = converged ? right : c.planned_episodes;
     if (span) layout.xaxis.range = [-0.5, span - 0.5];
     if ((span || c.episodes.length) <= 20) layout.xaxis.dtick = 1;
     Plotly.react(curvesPlot, traces, layout, { displaylogo: false, responsive: true });
