@@ -2,7 +2,7 @@
 
 One module per idea: ``app`` (the Typer app, console, quiet logging and ``-v``),
 ``services`` (``serve``, ``worker``, ``up``), ``experiments`` (``submit``, ``status``),
-``reports`` (``report``), ``transfer`` (``export``, ``import``), ``jobs`` (``promote``), ``tables`` and
+``reports`` (``report``), ``transfer`` (``export``, ``import``), ``jobs`` (``promote``, ``cancel``), ``tables`` and
 ``progress`` (what they print), ``client`` and ``sse_client`` (the HTTP API, the only
 way in), ``stack`` (the supervisor behind ``casrl up``).
 
@@ -18,7 +18,7 @@ import sys
 from service.cli import services, experiments, jobs, reports, transfer  # noqa: F401, I001 - they register their commands, in help order
 from service.cli.app import app
 
-SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "promote", "up", "report", "export", "import"}
+SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "promote", "cancel", "up", "report", "export", "import"}
 
 
 def _mount_library_commands() -> None:

@@ -62,6 +62,11 @@ class ApiClient:
     def job(self, job_id: str) -> dict[str, Any]:
         return self._json(self.http.get(f"/jobs/{job_id}"))
 
+    def cancel(self, experiment_id: str, keep_running: bool = False) -> dict[str, Any]:
+        """POST /experiments/{id}/cancel; ``keep_running``: only the queued jobs (a drain)."""
+        params = {"keep_running": "true"} if keep_running else {}
+        return self._json(self.http.post(f"/experiments/{experiment_id}/cancel", params=params))
+
     def promote(self, job_id: str) -> dict[str, Any]:
         """POST /jobs/{id}/promote: the queued job goes to the head of its queue."""
         return self._json(self.http.post(f"/jobs/{job_id}/promote"))

@@ -1,4 +1,4 @@
-"""``casrl promote``: queued jobs to the head of their queue, in the order given."""
+"""``casrl promote`` and ``casrl cancel``: which queued jobs run next, and which do not run at all."""
 
 from __future__ import annotations
 
@@ -73,3 +73,23 @@ def promote(
         console.print(lines[job_id])
     if any("not promoted" in line for line in lines.values()):
         raise typer.Exit(1)
+
+
+@app.command()
+def cancel(
+    experiment_id: Annotated[str, typer.Argument(help="an experiment id")],
+    keep_running: Annotated[
+        bool, typer.Option("--keep-running", help="cancel only the queued jobs; running ones finish (a drain)")
+    ] = False,
+    api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
+    api_key: Annotated[str | None, typer.Option(help="API key (CASRL_API_KEY)")] = None,
+) -> None:
+    """Cancel an experiment's jobs; they keep what they wrote, and submitting the spec again resumes them.
+
+    ``--keep-running`` is the drain before a stop: nothing new starts, so no job is left
+    half-done at the stop (a half-done job restarts from episode 0 on another machine
+    unless its checkpoint travels), and the running ones finish.
+    """
+    out = api_client(api_url, api_key).cancel(experiment_id, keep_running)
+    console.print(f"{out['id']}: {out['cancelled']} queued jobs cancelled, {out['stopping']} running jobs stopping"
+                  + ("; the running ones finish" if keep_running else ""))

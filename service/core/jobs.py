@@ -345,7 +345,9 @@ def cancel_job(session: Session, job_id: str) -> tuple[Job, list[tuple[str, int]
     return job, []
 
 
-def cancel_experiment(session: Session, experiment_id: str) -> list[tuple[str, int]]:
+def cancel_experiment(session: Session, experiment_id: str, keep_running: bool = False) -> list[tuple[str, int]]:
+    """Queued jobs -> cancelled; running ones are asked to stop, unless ``keep_running`` (a drain:
+    they finish, nothing new starts, and resubmitting the spec resumes the cancelled ones)."""
     now = utcnow()
     queued = session.execute(
         update(Job)
@@ -353,7 +355,7 @@ def cancel_experiment(session: Session, experiment_id: str) -> list[tuple[str, i
         .values(status="cancelled", cancel_requested=True, finished_at=now, updated_at=now)
         .returning(Job.id, Job.attempt)
     ).all()
-    running = session.execute(
+    running = [] if keep_running else session.execute(
         update(Job)
         .where(Job.experiment_id == experiment_id, Job.status == "running", Job.cancel_requested.is_(False))
         .values(cancel_requested=True, updated_at=now)

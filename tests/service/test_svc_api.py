@@ -83,7 +83,8 @@ def test_writes_need_a_key_reads_do_not(client: TestClient) -> None:
     r = client.post("/experiments", json=SPEC, headers={"X-API-Key": KEY})
     assert r.status_code == 201
     exp_id, job_id = r.json()["id"], r.json()["jobs"][0]["id"]
-    for path in (f"/experiments/{exp_id}/cancel", f"/jobs/{job_id}/cancel", f"/jobs/{job_id}/retry", f"/jobs/{job_id}/promote"):
+    for path in (f"/experiments/{exp_id}/cancel", f"/experiments/{exp_id}/cancel?keep_running=true", f"/jobs/{job_id}/cancel",
+                 f"/jobs/{job_id}/retry", f"/jobs/{job_id}/promote"):
         assert client.post(path).status_code == 401, path
     assert client.get(f"/experiments/{exp_id}").status_code == 200
     assert client.get(f"/jobs/{job_id}").status_code == 200
@@ -166,6 +167,34 @@ def test_cancel_and_retry(client: TestClient, api_settings: Settings) -> None:
     assert retried.status_code == 200 and retried.json()["status"] == "queued" and retried.json()["attempt"] == 2
     q = rq_queue(api_settings)
     assert f"{j1}-a2" in q.job_ids
+
+
+def test_a_drain_cancels_the_queued_jobs_and_lets_the_running_one_finish(
+    client: TestClient, api_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``casrl cancel EXP --keep-running``: the stop of a session that should leave no job half-done."""
+    from typer.testing import CliRunner
+
+    from service.cli import app, jobs as cli_jobs
+    from service.cli.client import ApiClient
+    from service.core.db import Database
+
+    exp = client.post("/experiments", json=SPEC, headers=AUTH).json()
+    a, b, c = (j["id"] for j in exp["jobs"])
+    with Database.from_url(api_settings.resolved_database_url).write() as s:
+        t.claim(s, a, 1, "w")
+    api = ApiClient("http://testserver", KEY)
+    api.http = client
+    client.headers.update(AUTH)
+    monkeypatch.setattr(cli_jobs, "api_client", lambda url, key: api)
+    result = CliRunner().invoke(app, ["cancel", exp["id"], "--keep-running"])
+    assert result.exit_code == 0, result.output
+    assert "2 queued jobs cancelled, 0 running jobs stopping" in result.output
+    running = client.get(f"/jobs/{a}").json()
+    assert running["status"] == "running" and running["cancel_requested"] is False  # it finishes
+    assert {client.get(f"/jobs/{j}").json()["status"] for j in (b, c)} == {"cancelled"}
+    again = client.post("/experiments", json=SPEC, headers=AUTH).json()  # the next session resubmits
+    assert again["id"] == exp["id"] and again["reuse"]["resumed"] == 2 and again["reuse"]["in_flight"] == 1
 
 
 def test_promote_runs_a_queued_job_next(client: TestClient, api_settings: Settings) -> None:

@@ -162,15 +162,23 @@ def list_jobs(
     dependencies=[Depends(require_write)],
     responses={401: {"model": ErrorOut}, 404: {"model": ErrorOut}},
 )
-def cancel_experiment(experiment_id: ExpId, c: ServiceContext = Depends(ctx)) -> CancelOut:
+def cancel_experiment(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    keep_running: Annotated[
+        bool,
+        Query(description="cancel only the queued jobs and let the running ones finish (a drain before a stop); "
+                          "submitting the spec again resumes the cancelled ones"),
+    ] = False,
+) -> CancelOut:
     """Queued jobs are cancelled at once; running ones stop within about a second, keeping their metrics."""
     with c.db.write() as session:
         if queries.get_experiment(session, experiment_id) is None:
             raise HTTPException(404, f"no experiment {experiment_id}")
         before = queries.experiment_progress(session, experiment_id)
-        dropped = transitions.cancel_experiment(session, experiment_id)
+        dropped = transitions.cancel_experiment(session, experiment_id, keep_running=keep_running)
     _drop(c, dropped)
-    return CancelOut(id=experiment_id, cancelled=len(dropped), stopping=before.counts["running"])
+    return CancelOut(id=experiment_id, cancelled=len(dropped), stopping=0 if keep_running else before.counts["running"])
 
 
 def _drop(c: ServiceContext, executions: list[tuple[str, int]]) -> None:
