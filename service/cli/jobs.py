@@ -62,16 +62,19 @@ def promote(
     if not ids:
         console.print("no queued job matches: nothing to promote")
         raise typer.Exit(1)
-    lines: dict[str, str] = {}
+    outcome: dict[str, dict[str, Any] | ApiError] = {}
     for job_id in reversed(ids):  # each goes on the head: the first given ends up first
         try:
-            out = client.promote(job_id)
-            lines[job_id] = f"{job_id}: at the head of {out['queue']}"
+            outcome[job_id] = client.promote(job_id)
         except ApiError as exc:
-            lines[job_id] = f"[yellow]{job_id}: not promoted[/yellow] ({exc})"
+            outcome[job_id] = exc
     for job_id in ids:  # reported in the order they will run
-        console.print(lines[job_id])
-    if any("not promoted" in line for line in lines.values()):
+        res = outcome[job_id]
+        if isinstance(res, ApiError):
+            console.print(f"[yellow]{job_id}: not promoted[/yellow] ({res})")
+        else:
+            console.print(f"{job_id}: at the head of {res['queue']}")
+    if any(isinstance(res, ApiError) for res in outcome.values()):
         raise typer.Exit(1)
 
 

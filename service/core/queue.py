@@ -132,7 +132,7 @@ class JobQueue:
         self.settings = settings
         self.namespace = namespace
         self._queues: dict[str, Queue] = {}
-        self._promote: Any = None
+        self._promote = redis.register_script(_PROMOTE)  # EVALSHA; redis-py loads it on the first call
 
     @classmethod
     def from_settings(cls, settings: Settings, namespace: str | None = None) -> JobQueue:
@@ -187,8 +187,6 @@ class JobQueue:
         not at all.  False when the id is not in the list: a worker has just taken it, or
         Redis lost it (the reaper re-enqueues it).
         """
-        if self._promote is None:
-            self._promote = self.redis.register_script(_PROMOTE)  # EVALSHA, loaded on first use
         return bool(self._promote(keys=[self.queue(queue).key], args=[rq_job_id(job_id, attempt)]))
 
     def drop(self, executions: Iterable[tuple[str, int]]) -> None:

@@ -38,6 +38,8 @@ def curves(
         with_data = sorted({int(r) for r in rows})
         details = [job_detail(j, v.episode[rows == r]) for r, j in enumerate(used)]
         counts = group.status_counts()
+        # its own budget (PCPO's 200 beside 20): figures draw a far longer one as its converged value
+        own = max((planned_adapt_episodes(j) for j in group.jobs), default=0) if phase == "adapt" else 0
         methods.append(
             {
                 "env": group.env,
@@ -53,9 +55,7 @@ def curves(
                 "seeds_used": len(used),
                 "seeds_with_data": len(with_data),
                 "complete_through": complete_through(b.n, len(with_data)),
-                # its own budget (PCPO's 200 beside 20): figures draw a far longer one as its converged value
-                "planned_episodes": max((planned_adapt_episodes(j) for j in group.jobs), default=0) or None
-                if phase == "adapt" else None,
+                "planned_episodes": own or None,
                 "status": counts,
                 "jobs": details,
             }

@@ -158,30 +158,27 @@ def get_heatmap_figure(
     return _figure(figures.heatmap_figure(payload, fmt), fmt, f"{experiment_id}-heatmap")
 
 
-# ----------------------------------------------------------------------------- cost
-@router.get("/{experiment_id}/cost", response_model=CostOut, responses=ERRORS)
-def get_cost(
-    experiment_id: ExpId,
-    c: ServiceContext = Depends(ctx),
-    cache: MetricCache = Depends(metric_cache),
-    env: EnvQ = None,
-    include: IncludeQ = "all",
-) -> dict[str, Any]:
-    """Core-hours per method (in all, per phase, per job), from every episode's measured wall time."""
-    return _run(c, cost, cache, experiment_id, env=env, include=include)
+# ----------------------------------------------------------------------------- cost, model error, summary
+def _per_env_route(path: str, fn: Callable[..., dict[str, Any]], model: type, name: str, doc: str) -> None:
+    """A results endpoint whose only options are ``env`` and ``include`` (cost, model error)."""
+
+    def endpoint(
+        experiment_id: ExpId,
+        c: ServiceContext = Depends(ctx),
+        cache: MetricCache = Depends(metric_cache),
+        env: EnvQ = None,
+        include: IncludeQ = "all",
+    ) -> dict[str, Any]:
+        return _run(c, fn, cache, experiment_id, env=env, include=include)
+
+    endpoint.__name__, endpoint.__doc__ = name, doc  # the OpenAPI operation and its description
+    router.get(f"/{{experiment_id}}/{path}", response_model=model, responses=ERRORS)(endpoint)
 
 
-# ----------------------------------------------------------------------------- model error, summary
-@router.get("/{experiment_id}/model-error", response_model=ModelErrorOut, responses=ERRORS)
-def get_model_error(
-    experiment_id: ExpId,
-    c: ServiceContext = Depends(ctx),
-    cache: MetricCache = Depends(metric_cache),
-    env: EnvQ = None,
-    include: IncludeQ = "all",
-) -> dict[str, Any]:
-    """One-step MSE in the safe (``mse_safe``) and unsafe (``mse_unsafe``) region, per method and phase."""
-    return _run(c, model_error, cache, experiment_id, env=env, include=include)
+_per_env_route("cost", cost, CostOut, "get_cost",
+               "Core-hours per method (in all, per phase, per job), from every episode's measured wall time.")
+_per_env_route("model-error", model_error, ModelErrorOut, "get_model_error",
+               "One-step MSE in the safe (``mse_safe``) and unsafe (``mse_unsafe``) region, per method and phase.")
 
 
 @router.get("/{experiment_id}/model-error.{fmt}", responses=ERRORS, response_class=Response)
