@@ -103,6 +103,19 @@ def test_planning_decoder_float32_matches_decode(scale):
     torch.testing.assert_close(sigma, ref_sigma[0], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.parametrize("scale", [1.0, 40.0])
+def test_device_attention_needs_no_host_read_and_matches_the_cpu_path(scale):
+    """Accelerators (and a compiled step) take ``attend_softmax``, which reads nothing back to
+    the host; on the CPU it must give the bound-shifted path's answer, in both of its branches."""
+    model, ctx, x_t, z = _anp_and_context(scale=scale)
+    dec = model.planning_decoder(ctx, z, torch.float32)
+    with torch.no_grad():
+        q = dec.queries(x_t[0])
+        cpu_path = dec.attend(q)
+        device_path = dec.attend_softmax(q.view(q.shape[0], model.heads, model.dk))
+    torch.testing.assert_close(device_path, cpu_path, atol=1e-6, rtol=1e-5)
+
+
 def test_planning_decoder_bf16_close_and_block_split_invisible(monkeypatch):
     model, ctx, x_t, z = _anp_and_context(heads=4)
     with torch.no_grad():

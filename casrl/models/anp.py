@@ -497,10 +497,10 @@ class PlanningDecoder:
         heads, dk = model.heads, model.dk
         qh = q.view(n, heads, dk)
         # off the CPU, reading the bound back would stall the device once per horizon step
-        # (a host sync inside the rollout loop), so accelerators always take the max-shifted softmax
-        if q.device.type != "cpu":
-            att = _attend(qh.transpose(0, 1)[None], self.ctx.keys, self.ctx.values, None)[0]
-            return att.transpose(0, 1).reshape(n, -1)
+        # (a host sync inside the rollout loop), and a compiled step cannot read it at all, so
+        # both take torch's softmax, which shifts by the row max on the device
+        if q.device.type != "cpu" or torch.compiler.is_compiling():
+            return self.attend_softmax(qh)
         c = qh.norm(dim=-1) * self.key_norm_max  # Cauchy-Schwarz bound per row and head
         if float(c.max()) > _SHIFT_BOUND:  # rare: max-shifted softmax, as in _attend
             att = _attend(qh.transpose(0, 1)[None], self.ctx.keys, self.ctx.values, None)[0]
@@ -515,6 +515,12 @@ class PlanningDecoder:
         out = outs[0] if len(outs) == 1 else torch.cat(outs, 2)
         att = out[:, :dk] / out[:, dk:].clamp_min(1e-30)  # (H, dv, N)
         return att.permute(2, 0, 1).reshape(n, heads * dk)
+
+    def attend_softmax(self, qh: Tensor) -> Tensor:
+        """``(N, H, dk)`` queries -> ``(N, H * dv)`` through ``torch.softmax``: no value read back to the host."""
+        keys, values = self.ctx.keys[0].float(), self.ctx.values[0].float()  # (H, Nc, dk)
+        w = torch.softmax(torch.matmul(qh.transpose(0, 1), keys.transpose(-1, -2)), -1)  # (H, N, Nc)
+        return torch.matmul(w, values).transpose(0, 1).reshape(qh.shape[0], -1)
 
     def head(
         self, att: Tensor, x: Tensor, z: Tensor | None = None, zb: Tensor | None = None
