@@ -27,6 +27,7 @@ import torch
 from casrl import RunSpec
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
+from planning import cpu_flags  # the same ISA flags as the planning bench
 
 VARIANTS = {
     "default": {},
@@ -55,15 +56,6 @@ def study_step(pop: int):
     both = torch.randn(layout.members, rows + layout.prior_rows, task.obs_dim, generator=gen)
     act = torch.rand(layout.members, rows + layout.prior_rows, task.act_dim, generator=gen) * 2 - 1
     return step.fn, rows, both, act, cfg
-
-
-def cpu_flags() -> list[str]:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
-    except OSError:
-        return []
-    return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
 
 
 def main() -> None:
