@@ -76,7 +76,7 @@ class ApiClient:
         return self._json(self.http.get(f"/experiments/{experiment_id}/{endpoint}", params=params))
 
     def result_text(self, experiment_id: str, endpoint: str, **params: Any) -> str:
-        """A text rendering of a result (``claims.md``)."""
+        """A text rendering of a result (``claims.md``, ``summary.md``)."""
         response = self.http.get(f"/experiments/{experiment_id}/{endpoint}", params=params)
         if response.status_code >= 400:
             self._json(response)  # raises ApiError with the server's message

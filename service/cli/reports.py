@@ -98,8 +98,8 @@ def report(
 
 
 def save_report(client: Any, experiment_id: str, out: Path, formats: list[str], include: str = "all") -> list[Path]:
-    """Fetches each figure in each format, the summary, curves and claims as JSON and the claims
-    table as markdown, every one over the same jobs (``include``); returns the files written."""
+    """Fetches each figure in each format, the summary, curves and claims as JSON, and the claims
+    and summary tables as markdown, every one over the same jobs (``include``); returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     client.experiment(experiment_id)  # a clear 404 before anything is written
     written: list[Path] = []
@@ -107,9 +107,10 @@ def save_report(client: Any, experiment_id: str, out: Path, formats: list[str], 
         path = out / f"{name}.json"
         path.write_text(json.dumps(client.result(experiment_id, endpoint, include=include), indent=2))
         written.append(path)
-    path = out / "claims.md"
-    path.write_text(client.result_text(experiment_id, "claims.md", include=include))
-    written.append(path)
+    for name in ("claims.md", "summary.md"):
+        path = out / name
+        path.write_text(client.result_text(experiment_id, name, include=include))
+        written.append(path)
     for stem, endpoint, query in REPORT_FIGURES:
         for fmt in formats:
             figure = client.figure(experiment_id, endpoint, fmt, include=include, **query)

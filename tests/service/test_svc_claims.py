@@ -1,5 +1,5 @@
 """Welch's test against hand-worked numbers and scipy; the claim verdicts; the claims of a
-known experiment in the store, over HTTP (/summary comparisons, /claims, /claims.md)."""
+known experiment in the store, over HTTP (/summary comparisons, /claims, /claims.md, /summary.md)."""
 
 from __future__ import annotations
 
@@ -172,6 +172,14 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     md = client.get(f"/experiments/{exp_id}/claims.md")
     assert md.status_code == 200 and md.headers["content-type"].startswith("text/markdown")
     assert "| cartpole | C3 | **reproduced** | violation_rate | casrl @ corners | casrl @ centre | a > b | 3, 3 |" in md.text
+
+    # the per-method table: return 11.0 ± t(2) 4.303 * 0.1 / sqrt(3) = ± 0.25; violations 1.5 v = 15 % ± 7.45 %;
+    # no episode carries wall_s here, so there is no core-hour figure
+    table = client.get(f"/experiments/{exp_id}/summary.md")
+    assert table.status_code == 200 and table.headers["content-type"].startswith("text/markdown")
+    assert "| cartpole | casrl | 3 (0) | 11.0 [10.8, 11.2] (n=3) | 15.0 % [7.5 %, 22.5 %] (n=3) |" in table.text
+    assert "| adaptive return, last 10 % |" in table.text and table.text.count("| cartpole |") == 3
+    assert client.get(f"/experiments/{exp_id}/summary.md", params={"include": "nonsense"}).status_code == 422
 
 
 def test_regions_by_hand(database: Database, settings: Settings) -> None:

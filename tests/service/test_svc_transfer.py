@@ -187,9 +187,10 @@ def test_import_then_report_rebuilds_figures_and_claims(database: Database, sett
     r = run("report", str(export_dir), "--store", "--out", str(report_dir), "--formats", "png", DATABASE_URL=fresh)
     assert r.returncode == 0, r.stderr
     names = {p.name for p in report_dir.iterdir()}
-    assert {"summary.json", "claims.json", "claims.md", "cost.json", "curves-adapt.png", "heatmap-return.png", "model-error.png"} <= names
+    assert {"summary.json", "summary.md", "claims.json", "claims.md", "cost.json", "curves-adapt.png", "heatmap-return.png", "model-error.png"} <= names
     claims_md = (report_dir / "claims.md").read_text()
     assert "| cartpole | C1 |" in claims_md and "not run" in claims_md  # maml is not in this experiment
+    assert "| cartpole | casrl |" in (report_dir / "summary.md").read_text()
     summary = json.loads((report_dir / "summary.json").read_text())
     assert {m["method"] for m in summary["methods"]} == {"casrl", "pets"} and summary["comparisons"]
     # a study still running: --include finished reads only the jobs that stored their whole schedule

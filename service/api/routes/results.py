@@ -20,7 +20,7 @@ from service.api.context import ServiceContext
 from service.api.deps import EXPERIMENT_ID, ctx
 from service.api.schemas import ClaimsOut, CostOut, CurvesOut, ErrorOut, HeatmapOut, ModelErrorOut, SummaryOut
 from service.core import queries
-from service.results import claims, exports, figures, transfer
+from service.results import claims, exports, figures, summary_table, transfer
 from service.results.cache import MetricCache
 from service.results.cost import cost
 from service.results.curves import curves
@@ -208,6 +208,21 @@ def get_summary(
     """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
     and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n."""
     return _run(c, summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
+
+
+@router.get("/{experiment_id}/summary.md", responses=ERRORS, response_class=Response)
+def get_summary_markdown(
+    experiment_id: ExpId,
+    c: ServiceContext = Depends(ctx),
+    cache: MetricCache = Depends(metric_cache),
+    env: EnvQ = None,
+    window: Annotated[float, Query(gt=0, le=1)] = DEFAULT_WINDOW,
+    include: IncludeQ = "all",
+) -> Response:
+    """The per-method summary and core-hours per job as a markdown table (what ``casrl report`` writes to ``summary.md``)."""
+    stats = _run(c, summary, cache, experiment_id, env=env, window=window, include=include)
+    spent = _run(c, cost, cache, experiment_id, env=env, include=include)
+    return Response(summary_table.to_markdown(stats, spent), media_type="text/markdown; charset=utf-8")
 
 
 @router.get("/{experiment_id}/claims", response_model=ClaimsOut, responses=ERRORS)
