@@ -37,7 +37,7 @@ VARIANTS = {
 
 
 def study_step(pop: int):
-    """CASRL at the study preset with a 200-transition context; returns (step fn, rows per member, inputs)."""
+    """CASRL at the study preset with a full context: (step fn, learned rows per member, states, actions, config)."""
     cfg = resolve_config(RunSpec(env="cartpole", method="casrl", preset="study", overrides={"planner.dtype": "float32"}))
     task, env = make_task("cartpole"), make_env("cartpole")
     m = method_class("casrl")(cfg, task, torch.device("cpu"), 0)
@@ -67,8 +67,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     with torch.no_grad():
-        fn, rows, both, act, cfg = study_step(cfg_pop := 80)
-        print(f"config: study preset, population {cfg_pop} (first iCEM iteration), {rows} learned rows per member, "
+        pop = 80  # the study preset's first iCEM population
+        fn, rows, both, act, cfg = study_step(pop)
+        print(f"config: study preset, population {pop} (first iCEM iteration), {rows} learned rows per member, "
               f"members {both.shape[0]}, context {cfg.planner.context_size}, fp32, threads {args.threads}")
         print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, torch {torch.__version__}")
         print(f"cpu flags: {' '.join(cpu_flags())}")

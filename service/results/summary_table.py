@@ -11,6 +11,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy.orm import Session
+
+from service.results.cache import MetricCache
+from service.results.cost import cost
+from service.results.jobs import DEFAULT_WINDOW
+from service.results.summary import summary
+
 #: (summary statistic, column header, shown as a percentage)
 COLUMNS: tuple[tuple[str, str, bool], ...] = (
     ("final_return", "adaptive return, last {w}", False),
@@ -60,4 +67,13 @@ def to_markdown(summary: dict[str, Any], cost: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["COLUMNS", "cell", "to_markdown"]
+def summary_markdown(
+    session: Session, cache: MetricCache, experiment_id: str, env: str | None = None,
+    window: float = DEFAULT_WINDOW, include: str = "all",
+) -> str:
+    """``/summary`` and ``/cost`` over the same jobs, read in one session, as :func:`to_markdown`'s table."""
+    stats = summary(session, cache, experiment_id, env=env, window=window, include=include)
+    return to_markdown(stats, cost(session, cache, experiment_id, env=env, include=include))
+
+
+__all__ = ["COLUMNS", "cell", "summary_markdown", "to_markdown"]

@@ -8,7 +8,7 @@ follow running jobs.  Every JSON answer has a response model (``service.api.sche
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
@@ -30,12 +30,14 @@ from service.results.model_error import model_error
 from service.results.summary import summary
 
 router = APIRouter(prefix="/experiments", tags=["results"])
+T = TypeVar("T")
 
 ExpId = Annotated[str, Path(pattern=EXPERIMENT_ID, description="an experiment id")]
 _NAME = r"^[A-Za-z0-9_.:-]{1,64}$"
 MetricQ = Annotated[str, Query(pattern=_NAME, description="metric name, e.g. return, violation_rate, mse_safe")]
 PhaseQ = Annotated[str, Query(pattern="^(" + "|".join(PHASES) + ")$")]
 EnvQ = Annotated[str | None, Query(pattern=_NAME, description="only this environment")]
+WindowQ = Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")]
 MethodQ = Annotated[str | None, Query(pattern=_NAME, description="only this method")]
 IncludeQ = Annotated[
     str,
@@ -50,7 +52,7 @@ def metric_cache(c: ServiceContext = Depends(ctx)) -> MetricCache:
     return c.metric_cache
 
 
-def _run(c: ServiceContext, fn: Callable[..., dict[str, Any]], cache: MetricCache, experiment_id: str, **kw: Any) -> dict[str, Any]:
+def _run(c: ServiceContext, fn: Callable[..., T], cache: MetricCache, experiment_id: str, **kw: Any) -> T:
     try:
         with c.db.read() as session:
             return fn(session, cache, experiment_id, **kw)
@@ -201,7 +203,7 @@ def get_summary(
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
     env: EnvQ = None,
-    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = DEFAULT_WINDOW,
+    window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
     versus: Annotated[str | None, Query(pattern=_NAME, description="compare only against this method (as b)")] = None,
 ) -> dict[str, Any]:
@@ -216,13 +218,12 @@ def get_summary_markdown(
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
     env: EnvQ = None,
-    window: Annotated[float, Query(gt=0, le=1)] = DEFAULT_WINDOW,
+    window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> Response:
     """The per-method summary and core-hours per job as a markdown table (what ``casrl report`` writes to ``summary.md``)."""
-    stats = _run(c, summary, cache, experiment_id, env=env, window=window, include=include)
-    spent = _run(c, cost, cache, experiment_id, env=env, include=include)
-    return Response(summary_table.to_markdown(stats, spent), media_type="text/markdown; charset=utf-8")
+    table = _run(c, summary_table.summary_markdown, cache, experiment_id, env=env, window=window, include=include)
+    return Response(table, media_type="text/markdown; charset=utf-8")
 
 
 @router.get("/{experiment_id}/claims", response_model=ClaimsOut, responses=ERRORS)
@@ -230,7 +231,7 @@ def get_claims(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
-    window: Annotated[float, Query(gt=0, le=1, description="early / final window as a fraction of the adaptive episodes")] = DEFAULT_WINDOW,
+    window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> dict[str, Any]:
     """The paper's claims C1-C5 as checks on this experiment: per check the Welch test and a verdict, per claim a verdict."""
@@ -242,7 +243,7 @@ def get_claims_markdown(
     experiment_id: ExpId,
     c: ServiceContext = Depends(ctx),
     cache: MetricCache = Depends(metric_cache),
-    window: Annotated[float, Query(gt=0, le=1)] = DEFAULT_WINDOW,
+    window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> Response:
     """The claims table as markdown (what ``casrl report`` writes to ``claims.md``)."""
