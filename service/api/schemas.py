@@ -316,6 +316,10 @@ class CostMethodOut(BaseModel):
     core_hours: float
     core_hours_by_phase: dict[str, float]
     core_hours_per_job: float | None
+    core_hours_per_finished_job: float | None
+    jobs_unfinished: int
+    core_hours_remaining: float | None
+    longest_job_remaining_h: float | None
 
 
 class CostOut(BaseModel):
@@ -323,8 +327,13 @@ class CostOut(BaseModel):
 
     experiment_id: str
     definition: str
+    remaining_definition: str
     seq: int
     core_hours: float
+    core_hours_remaining: float
+    jobs_unfinished: int
+    jobs_unestimated: int
+    longest_job_remaining_h: float
     methods: list[CostMethodOut]
 
 

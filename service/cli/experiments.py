@@ -84,7 +84,7 @@ def status(
     as_json: Annotated[bool, typer.Option("--json", help="print the raw JSON")] = False,
 ) -> None:
     """Show one experiment (per-method progress, jobs) or list recent experiments."""
-    from service.cli.tables import experiments_table, jobs_table, summary_table
+    from service.cli.tables import experiments_table, jobs_table, remaining_line, summary_table
 
     client = api_client(api_url, api_key)
     out = out_console()
@@ -105,3 +105,5 @@ def status(
     out.print(jobs_table(jobs))
     if any(j["status"] == "finished" for j in jobs):
         out.print(summary_table(jobs))
+    if p["status"] != "finished":
+        out.print(remaining_line(client.result(experiment_id, "cost"), int(client.health().get("workers") or 0)))

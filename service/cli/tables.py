@@ -7,6 +7,7 @@ from typing import Any
 from rich.table import Table
 
 from service.results.aggregate import spread
+from service.results.cost import wall_hours_at_least
 
 
 def mean_std(values: list[float | None]) -> str:
@@ -77,3 +78,19 @@ def jobs_table(jobs: list[dict[str, Any]]) -> Table:
         table.add_row(j["id"], j["env"], j["method"], str(j["seed"]), job_state(j), str(j["attempt"]), episodes,
                       (j.get("heartbeat_at") or "")[11:19], (j.get("error") or "")[:60])
     return table
+
+
+def remaining_line(cost: dict[str, Any], workers: int) -> str:
+    """What is left in core-hours and, on the live workers, at least how long (``/cost``'s estimate)."""
+    n, left, skipped = cost["jobs_unfinished"], cost["core_hours_remaining"], cost["jobs_unestimated"]
+    if not n:
+        return "remaining: nothing (every job finished)"
+    parts = []
+    if n > skipped:
+        parts.append(f"about {left:.2f} core-h for {n - skipped}")
+        if workers:
+            at_least = wall_hours_at_least(left, cost["longest_job_remaining_h"], workers)
+            parts[-1] += f", at least {at_least:.2f} h on the {workers} live worker{'s' if workers != 1 else ''}"
+    if skipped:
+        parts.append(f"{skipped} without an estimate (no finished job of their method yet)")
+    return f"remaining: {n} unfinished job{'s' if n != 1 else ''}: " + "; ".join(parts)

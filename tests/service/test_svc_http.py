@@ -94,6 +94,11 @@ def test_cli_submit_wait_and_status(server: tuple[str, Settings], tmp_path: Path
     bad.write_text("env: cartpole\nmethods: [casrl]\nseeds: 0\n")
     refused = cli("submit", str(bad), env=env, timeout=60)
     assert refused.returncode == 2 and "seeds" in refused.stderr
+    more = tmp_path / "more.yaml"  # a third seed, with no worker running: its cost is estimated from the two
+    more.write_text(spec_file.read_text().replace("seeds: 2", "seeds: 3"))
+    waiting = cli("submit", str(more), env=env, timeout=60)
+    again = cli("status", waiting.stdout.split()[0], env=env, timeout=60)
+    assert "remaining: 1 unfinished job: about" in again.stdout, again.stdout
 
 
 @pytest.mark.slow
