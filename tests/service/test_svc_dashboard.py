@@ -156,6 +156,10 @@ def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp
         assert seen["bands"] == 2 and sorted(seen["heat"]) == [["casrl", 4], ["pets", 4]] and seen["svg"] >= 4
         summary = wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#summary tbody tr"))
         assert {r.text.split()[1] for r in summary} == {"casrl", "pets"}
+        cost = {r.text.split()[1]: r.text.split()[2:] for r in driver.find_elements(By.CSS_SELECTOR, "#cost tbody tr")}
+        assert set(cost) == {"casrl", "pets"} and all(float(v[0]) >= float(v[1]) > 0 and v[2:] == ["0", "0"]
+                                                      for v in cost.values()), cost  # 2 seeds: spent >= per job
+        assert driver.find_element(By.ID, "cost-left").text.startswith("nothing left: every job finished")
         jobs = driver.find_elements(By.CSS_SELECTOR, "#jobs tbody tr")
         assert len(jobs) == 4 and all(j.get_attribute("data-status") == "finished" for j in jobs)
         wait.until(lambda d: "on" in d.find_element(By.ID, "live").get_attribute("class"))  # following the SSE stream

@@ -121,6 +121,7 @@ function experimentView(root, id) {
   const head = el("div");
   const methodsBox = el("div");
   const summaryBox = el("div");
+  const costBox = el("div");
   const curvesPlot = el("div", { id: "curves-plot", class: "plot" });
   const curvesNotes = el("ul", { class: "notes" });
   const heatPlot = el("div", { id: "heatmap-plot", class: "plot" });
@@ -142,6 +143,8 @@ function experimentView(root, id) {
     methodsBox,
     el("h2", {}, "Summary"),
     summaryBox,
+    el("h2", {}, "Compute"),
+    costBox,
     el("h2", {}, "Curves"),
     el("div", { class: "controls" }, el("label", {}, "metric "), metricSel, el("label", {}, "phase "), phaseSel,
       el("span", { class: "small muted" }, "mean across seeds; band: 95% Student-t interval")),
@@ -190,6 +193,26 @@ function experimentView(root, id) {
       el("div", { class: "small muted" },
         `mean ± 95% CI half-width (n seeds). Early: adaptive episodes [0, ${s.methods[0] ? s.methods[0].early_window[1] : "w"}); `,
         `final: the last ${Math.round(100 * s.window)}% of the planned adaptive episodes.`),
+    );
+  }
+
+  function renderCost(c) {
+    const hours = (v) => fmt(v, 3);
+    const left = c.jobs_unfinished === 0 ? "nothing left: every job finished"
+      : `${c.jobs_unfinished} unfinished job${c.jobs_unfinished === 1 ? "" : "s"}: about ${fmt(c.core_hours_remaining, 3)} core-h left`
+        + (c.jobs_unfinished > c.jobs_unestimated ? ` (the longest job about ${fmt(c.longest_job_remaining_h, 3)} h)` : "")
+        + (c.jobs_unestimated ? `; ${c.jobs_unestimated} without an estimate (no finished job of their method yet)` : "");
+    costBox.replaceChildren(
+      el("table", { id: "cost" },
+        el("thead", {}, el("tr", {}, ["method", "core-h spent", "per finished job", "unfinished jobs", "core-h left"].map((h) => el("th", {}, h)))),
+        el("tbody", {}, c.methods.map((m) => el("tr", {},
+          el("td", {}, el("span", { style: `color:${color(m.method)}` }, "■ "), m.method, c.methods.some((o) => o.env !== m.env) ? ` (${m.env})` : ""),
+          el("td", { class: "num" }, hours(m.core_hours)),
+          el("td", { class: "num" }, hours(m.core_hours_per_finished_job)),
+          el("td", { class: "num" }, m.jobs_unfinished),
+          el("td", { class: "num" }, hours(m.core_hours_remaining)))))),
+      el("div", { id: "cost-left", class: "small muted" }, `${left}. Core-hours: measured episode wall time × threads; `,
+        "what is left: each unfinished job's unstored share of its method's mean finished job."),
     );
   }
 
@@ -324,14 +347,16 @@ function experimentView(root, id) {
     const at = Object.entries(state.at).filter(([k]) => k !== state.x && k !== state.y).map(([k, v]) => `${k}=${v}`).join(",");
     if (at) hq.set("at", at);
     const grid = hasGrid(exp.spec);
-    const [summary, curves, heat, modelErr, jobs] = await Promise.all([
+    const [summary, cost, curves, heat, modelErr, jobs] = await Promise.all([
       getJSON(`/experiments/${id}/summary`),
+      getJSON(`/experiments/${id}/cost`),
       getJSON(`/experiments/${id}/curves?${q}`),
       grid ? getJSON(`/experiments/${id}/heatmap?${hq}`) : Promise.resolve(null),
       getJSON(`/experiments/${id}/model-error`),
       getJSON(`/experiments/${id}/jobs?limit=1000`),
     ]);
     renderSummary(summary);
+    renderCost(cost);
     renderCurves(curves);
     if (heat && heat.x) {
       renderHeatControls(heat);
