@@ -20,15 +20,14 @@ Conventions, stated once:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
-from functools import lru_cache
 
 import numpy as np
 
 from service.core.types import finite_or_none
+from service.results.student_t import CI_LEVEL, t_quantile_two_sided
 
-CI_LEVEL = 0.95
 CI_KIND = (
     "95% two-sided Student-t interval for the mean across seeds: "
     "mean ± t(0.975, n-1)·std/√n with the sample std (ddof=1); null where n < 2"
@@ -36,56 +35,11 @@ CI_KIND = (
 
 
 # ----------------------------------------------------------------------------- Student t
-def t_cdf_central(t: float, df: int) -> float:
-    """P(|T| <= t) for Student's t with an integer ``df`` (Abramowitz & Stegun 26.7.3-4).
-
-    A closed form for integer degrees of freedom, so the service needs no scipy: the
-    finite series in cos²θ, θ = atan(t/√df), is exact.
-    """
+def t_critical(df: int, level: float = CI_LEVEL) -> float:
+    """The two-sided critical value t with P(|T| <= t) = level, for the band across ``df + 1`` seeds."""
     if df < 1:
         raise ValueError(f"degrees of freedom must be >= 1, got {df}")
-    if t <= 0:
-        return 0.0
-    theta = math.atan(t / math.sqrt(df))
-    c2, s = math.cos(theta) ** 2, math.sin(theta)
-    if df % 2 == 1:
-        if df == 1:
-            return 2.0 * theta / math.pi
-        term, total = 1.0, 1.0
-        for k in range(1, (df - 1) // 2):  # 1 + 2/3 c² + (2·4)/(3·5) c⁴ + ...
-            term *= c2 * (2 * k) / (2 * k + 1)
-            total += term
-        return 2.0 / math.pi * (theta + s * math.cos(theta) * total)
-    term, total = 1.0, 1.0
-    for k in range(1, df // 2):  # 1 + 1/2 c² + (1·3)/(2·4) c⁴ + ...
-        term *= c2 * (2 * k - 1) / (2 * k)
-        total += term
-    return s * total
-
-
-def central_quantile(central: Callable[[float], float], level: float) -> float:
-    """The ``t >= 0`` with ``central(t) = level``, by bisection, for an increasing ``central``
-    probability P(|T| <= t); the one inversion both the band and the Welch interval use."""
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
-    lo, hi = 0.0, 1.0
-    while central(hi) < level:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if central(mid) < level:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-12 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
-
-
-@lru_cache(maxsize=1024)
-def t_critical(df: int, level: float = CI_LEVEL) -> float:
-    """The two-sided critical value t with P(|T| <= t) = level (bisection on the exact CDF)."""
-    return central_quantile(lambda t: t_cdf_central(t, df), level)
+    return t_quantile_two_sided(float(df), level)
 
 
 # ----------------------------------------------------------------------------- one set of seeds

@@ -7,12 +7,9 @@ Why Welch, and why computed here rather than with scipy or a bootstrap:
   distribution is the right small-sample reference for means of per-seed values.
 * **Variances differ between methods** (a method that never violates has almost no
   spread), so the pooled-variance t-test is wrong and Welch's is the standard fix.
-* **No scipy at run time.**  The service already computes its Student-t bands without
-  scipy (:mod:`service.results.aggregate`); Welch's test needs the t distribution at a
-  *non-integer* degree of freedom (Welch-Satterthwaite), which the regularised
-  incomplete beta function gives exactly: ``P(|T| > t) = I_{df/(df+t²)}(df/2, 1/2)``.
-  That is forty lines of textbook numerics (a Lentz continued fraction), checked
-  against scipy in the tests, instead of a 40 MB dependency in every API image.
+* **No scipy at run time.**  Welch's test needs the t distribution at a *non-integer*
+  degree of freedom (Welch-Satterthwaite); :mod:`service.results.student_t` gives it,
+  and the bands across seeds use the same functions.
 """
 
 from __future__ import annotations
@@ -21,64 +18,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
-from service.results.aggregate import CI_LEVEL, central_quantile
-
-_EPS = 1e-15
-_TINY = 1e-300
-
-
-def _betacf(a: float, b: float, x: float) -> float:
-    """The continued fraction of the incomplete beta function (modified Lentz)."""
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > _TINY else _TINY)
-    h = d
-    for m in range(1, 10_000):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > _TINY else _TINY)
-        c = 1.0 + aa / c
-        c = c if abs(c) > _TINY else _TINY
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > _TINY else _TINY)
-        c = 1.0 + aa / c
-        c = c if abs(c) > _TINY else _TINY
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < _EPS:
-            break
-    return h
-
-
-def betainc(a: float, b: float, x: float) -> float:
-    """The regularised incomplete beta function I_x(a, b) for a, b > 0 and 0 <= x <= 1."""
-    if not 0.0 <= x <= 1.0:
-        raise ValueError(f"x must be in [0, 1], got {x}")
-    if x in (0.0, 1.0):
-        return x
-    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    front = math.exp(log_front)
-    if x < (a + 1.0) / (a + b + 2.0):  # the fraction converges fast on this side
-        return front * _betacf(a, b, x) / a
-    return 1.0 - front * _betacf(b, a, 1.0 - x) / b
-
-
-def t_two_sided_p(t: float, df: float) -> float:
-    """P(|T| >= |t|) for Student's t with ``df`` > 0 degrees of freedom (any real df)."""
-    if df <= 0:
-        raise ValueError(f"degrees of freedom must be > 0, got {df}")
-    if math.isinf(t):
-        return 0.0
-    return min(1.0, betainc(df / 2.0, 0.5, df / (df + t * t)))
-
-
-def t_quantile_two_sided(df: float, level: float = CI_LEVEL) -> float:
-    """The t with P(|T| <= t) = level, for any real ``df`` (Welch's), by bisection on :func:`t_two_sided_p`."""
-    return central_quantile(lambda t: 1.0 - t_two_sided_p(t, df), level)
-
+from service.results.student_t import CI_LEVEL, t_quantile_two_sided, t_two_sided_p
 
 @dataclass(frozen=True)
 class Welch:
@@ -134,4 +74,4 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
     return Welch(na, nb, ma, mb, diff, diff - half, diff + half, t, df, t_two_sided_p(t, df))
 
 
-__all__ = ["Welch", "betainc", "t_quantile_two_sided", "t_two_sided_p", "welch"]
+__all__ = ["Welch", "welch"]

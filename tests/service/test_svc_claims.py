@@ -11,11 +11,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.results import claims
-from service.results.aggregate import t_cdf_central
 from service.api.app import create_app
 from service.results.cache import MetricCache
 from service.core.settings import Settings
-from service.results.significance import betainc, t_quantile_two_sided, t_two_sided_p, welch
+from service.results.significance import welch
+from service.results.student_t import betainc, t_quantile_two_sided, t_two_sided_p
 from service.experiments.spec import ExperimentSpec
 from service.experiments.submit import create_experiment
 from service.core import jobs as t
@@ -56,13 +56,6 @@ def test_welch_agrees_with_scipy() -> None:
         assert t_quantile_two_sided(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-10)
     for a, b, x in ((0.5, 0.5, 0.2), (2.0, 0.5, 0.9), (15.0, 0.5, 0.99), (0.3, 7.0, 0.01)):
         assert betainc(a, b, x) == pytest.approx(special.betainc(a, b, x), rel=1e-10)
-
-
-def test_t_tail_at_integer_df_matches_the_exact_closed_form() -> None:
-    """A second, independent formula (service.results.aggregate's finite series) at integer df."""
-    for df in (1, 2, 3, 4, 7, 12, 30):
-        for x in (0.1, 1.0, 2.5, 6.0):
-            assert t_two_sided_p(x, df) == pytest.approx(1.0 - t_cdf_central(x, df), rel=1e-10, abs=1e-14)
 
 
 def test_welch_edge_cases() -> None:
