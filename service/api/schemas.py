@@ -361,7 +361,7 @@ class SummaryMethodOut(_Open):
 
 
 class ComparisonOut(_Open):
-    """``a`` vs ``b`` on one per-seed statistic: the difference, its 95% Welch interval and Welch's t-test."""
+    """``a`` vs ``b`` on one per-seed statistic: the difference, its 95% Welch interval and Welch's t-test, and the paired test by seed."""
 
     env: str
     metric: str
@@ -378,6 +378,10 @@ class ComparisonOut(_Open):
     df: Num
     p: Num
     note: str | None = None
+    paired: dict[str, Any] | None = Field(
+        None, description="the paired t-test by seed (n, mean_a, mean_b, difference, ci_low, ci_high, t, df, p); "
+        "null where the two methods ran different episode schedules"
+    )
 
 
 class SummaryOut(_Open):

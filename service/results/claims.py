@@ -1,9 +1,20 @@
-"""The paper's claims as measurable checks, judged with Welch's test on per-seed values.
+"""The paper's claims as measurable checks, judged by t-tests on per-seed values.
 
 A claim is a list of checks.  A check compares one per-seed statistic of two sides
 (a method, optionally restricted to a region of the evaluation grid) and says which
-way the paper expects the difference ``a - b`` to go.  Each check gets a verdict from
-its 95 % interval (equivalently, Welch's p against ``alpha``):
+way the paper expects the difference ``a - b`` to go.
+
+**Which test.**  The verdict comes from **Welch's** two-sample t-test on the per-seed
+values, the test the study fixed before its data.  A run's episodes are decided by its
+seed alone, though, so two sides that ran the same episode schedule meet the same
+disturbances at the same seed, and much of the spread across seeds is how hard each
+seed's draws are.  For those checks (every check of the paper's specs: all methods but
+PCPO share one schedule) the **paired t-test** on the per-seed differences is reported
+beside it (``paired``, with its own ``paired_verdict`` by the same rules): the sharper
+reading of the same seeds, never a replacement chosen after seeing the p.
+
+Each check gets a verdict from its 95 % interval (equivalently, the test's p against
+``alpha``):
 
 * ``less`` / ``greater``: *supports* when the interval excludes 0 on the expected side,
   *contradicts* when it excludes 0 on the other side, else *inconclusive*;
@@ -32,8 +43,8 @@ from service.core.types import finite_or_none
 from service.results.aggregate import cell_means
 from service.results.cache import MetricCache
 from service.results.grid import Grid, grid_for
-from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, read_columns, used_jobs
-from service.results.significance import welch
+from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, read_columns, same_schedule, used_jobs
+from service.results.significance import paired, welch
 from service.results.summary import SeedStats, seed_stats
 
 Expect = Literal["less", "greater", "similar", "not_much_less", "report"]
@@ -128,6 +139,13 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
 )
 
 
+TEST_TEXT = (
+    "Welch's two-sample t-test on per-seed values; 95% Welch interval of mean(a) - mean(b). "
+    "Beside it, where both sides ran the same episode schedule (a seed draws the same disturbances for every method): "
+    "the paired t-test on the per-seed differences over the seeds both have, with its own verdict"
+)
+
+
 # ----------------------------------------------------------------------------- verdicts
 def check_verdict(expect: Expect, test: dict[str, Any], margin: float) -> str:
     """supports / contradicts / inconclusive (or "" for a report-only check)."""
@@ -191,12 +209,12 @@ def _in_region(region: str, grid: Grid, index: tuple[int, ...]) -> bool:
 
 def region_values(
     session: Session, cache: MetricCache, experiment_id: str, env: str, method: str, metric: str, region: str, include: str
-) -> list[float | None]:
+) -> dict[int, float | None]:
     """Per seed: the mean over the region's cells of the seed's mean eval ``metric`` in each cell."""
     jobs, snap = read_columns(session, cache, experiment_id, [("eval", metric)])
     group = next((g for g in job_groups(jobs, env, None, include) if g.method == method), None)
     if group is None:
-        return []
+        return {}
     grid = grid_for(group.jobs[0])
     codes = {cell_id: code for code, cell_id in enumerate(snap.cell_ids)}
     chosen = sorted(c for cell_id, c in codes.items() if cell_id in grid.cells and _in_region(region, grid, grid.cells[cell_id]))
@@ -211,7 +229,7 @@ def region_values(
     count = ok.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         per_seed = np.where(count > 0, np.where(ok, per_cell, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan)
-    return [finite_or_none(x) for x in per_seed]
+    return {j.seed: finite_or_none(x) for j, x in zip(used, per_seed)}
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -250,7 +268,7 @@ def evaluate(
         "window": window,
         "include": include,
         "alpha": ALPHA,
-        "test": "Welch's two-sample t-test on per-seed values; 95% Welch interval of mean(a) - mean(b)",
+        "test": TEST_TEXT,
         "seq": snap.seq,
         "claims": out,
     }
@@ -276,16 +294,20 @@ def _run_check(
     if missing:
         return {**head, "verdict": "not run", "note": f"no jobs of {', '.join(sorted(set(missing)))} on {env}"}
 
-    def values(side: Side) -> list[float | None]:
+    def values(side: Side) -> dict[int, float | None]:
         if side.region is None:
-            return by_key[(env, side.method)].seed_values(check.metric)
+            return by_key[(env, side.method)].by_seed(check.metric)
         return region_values(session, cache, experiment_id, env, side.method, check.metric, side.region, include)
 
     try:
-        test = welch(values(check.a), values(check.b)).as_dict()
+        va, vb = values(check.a), values(check.b)
     except ResultError as exc:  # e.g. a sampled evaluation has no grid regions
         return {**head, "verdict": "not run", "note": str(exc)}
-    return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin)}
+    test = welch(list(va.values()), list(vb.values())).as_dict()
+    pairable = same_schedule(by_key[(env, check.a.method)].used, by_key[(env, check.b.method)].used)
+    by_seed = paired(va, vb).as_dict() if pairable else None
+    return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
+            "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None}
 
 
 # ----------------------------------------------------------------------------- markdown
@@ -313,22 +335,29 @@ def to_markdown(result: dict[str, Any]) -> str:
     lines = [
         f"# Claims: experiment {result['experiment_id']}",
         "",
-        f"{result['test']}; a check supports its claim when the interval excludes 0 on the expected side "
+        f"Test: {result['test']}. A check supports its claim when its interval excludes 0 on the expected side "
         f"(p < {result['alpha']}), or for a margin check lies on the right side of the margin. "
         f"Early/final windows: {result['window']:g} of the adaptive episodes; jobs: {result['include']}.",
         "",
-        "| env | claim | verdict | statistic | a | b | expected | n (a, b) | mean a | mean b | a − b [95 % CI] | p | check |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | claim | verdict | statistic | a | b | expected | n (a, b) | mean a | mean b | a − b [95 % CI] | p | check "
+        "| paired: n, a − b [95 % CI] | paired p | paired check |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in result["claims"]:
         for i, r in enumerate(c["checks"]):
             head = [c["env"], c["claim"], f"**{c['verdict']}**"] if i == 0 else ["", "", ""]
             expected = _EXPECT_TEXT[r["expect"]].format(m=r["margin"])
             if r["verdict"] == "not run":
-                numbers = ["–", "–", "–", "–", "–", f"not run: {r.get('note', '')}"]
+                numbers = ["–", "–", "–", "–", "–", f"not run: {r.get('note', '')}", "–", "–", "–"]
             else:
                 ci = f"{_num(r['difference'])} [{_num(r['ci_low'])}, {_num(r['ci_high'])}]"
                 numbers = [f"{r['n_a']}, {r['n_b']}", _num(r["mean_a"]), _num(r["mean_b"]), ci, _p(r["p"]), r["verdict"] or "–"]
+                pr = r.get("paired")
+                if pr is None:
+                    numbers += ["– (other schedules)", "–", "–"]
+                else:
+                    numbers += [f"{pr['n']}, {_num(pr['difference'])} [{_num(pr['ci_low'])}, {_num(pr['ci_high'])}]",
+                                _p(pr["p"]), r["paired_verdict"] or "–"]
             row = [*head, r["metric"], r["a"], r["b"], expected, *numbers]
             lines.append("| " + " | ".join(str(x) for x in row) + " |")
     lines += ["", "Claims:", ""]

@@ -9,6 +9,7 @@ All spreads are across seeds (see :mod:`service.results.aggregate`).
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -54,6 +55,31 @@ def planned_adapt_episodes(job: JobState) -> int:
         return int(job_config(job).adapt_episodes)
     except Exception:  # noqa: BLE001 - a stored spec the library no longer accepts: use what was written
         return 0
+
+
+def schedule_key(job: JobState) -> str:
+    """What decides a job's adaptive and evaluation episodes besides its seed.
+
+    ``casrl.run.build_schedule`` draws every episode's disturbance and start state from
+    the seed alone, so jobs with equal keys face the same episodes at the same seed:
+    their per-seed values can be compared seed by seed (a paired test).
+    """
+    if job.config is not None:
+        cfg = job.config
+        parts = {"adapt_episodes": cfg.get("adapt_episodes"), "eval": cfg.get("eval"), "env": cfg.get("env")}
+    else:
+        try:
+            c = job_config(job)
+        except Exception:  # noqa: BLE001 - a stored spec the library no longer accepts: not pairable
+            return f"unknown:{job.id}"
+        parts = {"adapt_episodes": c.adapt_episodes, "eval": c.eval.model_dump(mode="json"), "env": c.env.model_dump(mode="json")}
+    return json.dumps({"env_name": job.env, **parts}, sort_keys=True, default=str)
+
+
+def same_schedule(a: list[JobState], b: list[JobState]) -> bool:
+    """Whether every job of ``a`` and ``b`` runs the same episode schedule (so seeds pair up)."""
+    keys = {schedule_key(j) for j in a} | {schedule_key(j) for j in b}
+    return len(keys) == 1 and bool(a) and bool(b)
 
 
 @dataclass

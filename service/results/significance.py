@@ -15,7 +15,7 @@ Why Welch, and why computed here rather than with scipy or a bootstrap:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 
 from service.results.student_t import CI_LEVEL, t_quantile_two_sided, t_two_sided_p
@@ -74,4 +74,53 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
     return Welch(na, nb, ma, mb, diff, diff - half, diff + half, t, df, t_two_sided_p(t, df))
 
 
-__all__ = ["Welch", "welch"]
+@dataclass(frozen=True)
+class Paired:
+    """``mean(a_s - b_s)`` over the seeds ``s`` both sides have, with its paired t-test.  None where undefined."""
+
+    n: int
+    mean_a: float | None
+    mean_b: float | None
+    difference: float | None
+    ci_low: float | None
+    ci_high: float | None
+    t: float | None
+    df: float | None
+    p: float | None
+    note: str | None = None
+
+    def as_dict(self) -> dict[str, float | int | str | None]:
+        return asdict(self)
+
+
+def paired(a: Mapping[int, float | None], b: Mapping[int, float | None], level: float = CI_LEVEL) -> Paired:
+    """The paired t-test by seed: a one-sample t-test of the per-seed differences ``a[s] - b[s]``.
+
+    Why pair: a run's episodes are decided by its seed alone (``casrl.run.build_schedule``),
+    so two methods with the same episode schedule face the same disturbances and start
+    states at the same seed.  Much of the spread across seeds is how hard that seed's
+    draws are, and it is shared; the differences remove it.  Seeds missing on either side
+    (or non-finite) are left out.  Needs 2 shared seeds.
+    """
+    shared = sorted(s for s in set(a) & set(b) if _clean([a[s]]) and _clean([b[s]]))
+    xa, xb = [float(a[s]) for s in shared], [float(b[s]) for s in shared]  # type: ignore[arg-type]
+    n = len(shared)
+    if n == 0:
+        return Paired(0, None, None, None, None, None, None, None, None, "no seed on both sides")
+    ma, mb = sum(xa) / n, sum(xb) / n
+    d = [x - y for x, y in zip(xa, xb)]
+    diff = sum(d) / n
+    if n < 2:
+        return Paired(n, ma, mb, diff, None, None, None, None, None, "needs at least 2 seeds on both sides")
+    var = sum((x - diff) ** 2 for x in d) / (n - 1)
+    if var <= 0.0:
+        if diff == 0.0:
+            return Paired(n, ma, mb, diff, diff, diff, None, None, None, "the same difference at every seed: zero")
+        return Paired(n, ma, mb, diff, diff, diff, None, None, 0.0, "the same difference at every seed: p = 0")
+    se = math.sqrt(var / n)
+    t, df = diff / se, float(n - 1)
+    half = t_quantile_two_sided(df, level) * se
+    return Paired(n, ma, mb, diff, diff - half, diff + half, t, df, t_two_sided_p(t, df))
+
+
+__all__ = ["Paired", "Welch", "paired", "welch"]

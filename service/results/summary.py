@@ -23,7 +23,10 @@ from sqlalchemy.orm import Session
 from service.core.queries import JobState
 from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread, tolist, window_size
 from service.results.cache import MetricCache, Snapshot
-from service.results.jobs import DEFAULT_WINDOW, Group, ResultError, job_groups, planned_adapt_episodes, read_columns, column_rows, used_jobs
+from service.results.jobs import (
+    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, planned_adapt_episodes, read_columns, same_schedule, used_jobs,
+)
+from service.results.significance import paired, welch
 
 
 #: the summary's per-seed statistics, in table order
@@ -51,6 +54,9 @@ class SeedStats:
 
     def seed_values(self, name: str) -> list[float | None]:
         return tolist(self.values[name])
+
+    def by_seed(self, name: str) -> dict[int, float | None]:
+        return dict(zip(self.seeds, self.seed_values(name)))
 
 
 def seed_stats(
@@ -101,11 +107,11 @@ def seed_stats(
 
 
 def compare(a: SeedStats, b: SeedStats, metric: str) -> dict[str, Any]:
-    """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n."""
-    from service.results.significance import welch
-
+    """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n; and the
+    paired test by seed where both ran the same episode schedule (``paired``; null otherwise)."""
     test = welch(a.seed_values(metric), b.seed_values(metric))
-    return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict()}
+    pair = paired(a.by_seed(metric), b.by_seed(metric)).as_dict() if same_schedule(a.used, b.used) else None
+    return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict(), "paired": pair}
 
 
 def summary(
@@ -157,7 +163,10 @@ def summary(
             "spread": "n, mean, std and " + CI_KIND,
             "comparisons": "a vs b on each statistic: difference mean(a) - mean(b) over per-seed values, "
             "the 95% Welch interval of the difference, Welch's t-test (t, Welch-Satterthwaite df, two-sided p), "
-            "n_a and n_b seeds; null where a side has fewer than 2 seeds",
+            "n_a and n_b seeds; null where a side has fewer than 2 seeds. "
+            "paired: where a and b ran the same episode schedule (a seed then draws the same disturbances and start "
+            "states for both), the paired t-test of the per-seed differences a - b over the seeds both have "
+            "(n, mean difference, 95% interval, t, df = n - 1, p); null where the schedules differ",
         },
         "seq": snap.seq,
         "methods": out,

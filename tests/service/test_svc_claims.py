@@ -14,7 +14,7 @@ from service.results import claims
 from service.api.app import create_app
 from service.results.cache import MetricCache
 from service.core.settings import Settings
-from service.results.significance import welch
+from service.results.significance import paired, welch
 from service.results.student_t import betainc, t_quantile_two_sided, t_two_sided_p
 from service.experiments.spec import ExperimentSpec
 from service.experiments.submit import create_experiment
@@ -56,6 +56,26 @@ def test_welch_agrees_with_scipy() -> None:
         assert t_quantile_two_sided(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-10)
     for a, b, x in ((0.5, 0.5, 0.2), (2.0, 0.5, 0.9), (15.0, 0.5, 0.99), (0.3, 7.0, 0.01)):
         assert betainc(a, b, x) == pytest.approx(special.betainc(a, b, x), rel=1e-10)
+
+
+def test_paired_matches_the_hand_computation_and_scipy() -> None:
+    from scipy import stats
+
+    a, b = {0: 1.0, 1: 2.0, 2: 4.0, 3: 9.0}, {0: 0.5, 1: 1.0, 2: 3.5, 3: None, 7: 1.0}  # seeds 0-2 pair up
+    r = paired(a, b)
+    # differences 0.5, 1.0, 0.5: mean 2/3, sample sd sqrt(1/12), se = sd / sqrt(3) = 1/6
+    assert (r.n, r.mean_a, r.mean_b) == (3, pytest.approx(7 / 3), pytest.approx(5 / 3))
+    assert r.difference == pytest.approx(2 / 3) and r.df == 2.0 and r.t == pytest.approx(4.0)
+    ref = stats.ttest_rel([1.0, 2.0, 4.0], [0.5, 1.0, 3.5])
+    assert r.p == pytest.approx(ref.pvalue, rel=1e-9)
+    ci = ref.confidence_interval(0.95)
+    assert (r.ci_low, r.ci_high) == (pytest.approx(ci.low, rel=1e-9), pytest.approx(ci.high, rel=1e-9))
+    # the shared per-seed difficulty that Welch keeps in its spread and the pairing removes
+    hard = {0: 1.0, 1: 50.0, 2: 100.0}
+    better = {s: v + 5.0 + 0.1 * s for s, v in hard.items()}
+    assert paired(better, hard).p < 0.01 < 0.5 < welch(list(better.values()), list(hard.values())).p
+    assert paired({0: 1.0}, {0: 2.0}).p is None and paired({0: 1.0}, {1: 2.0}).n == 0
+    assert paired({0: 1.0, 1: 2.0}, {0: 0.0, 1: 1.0}).p == 0.0  # the same difference at every seed
 
 
 def test_welch_edge_cases() -> None:
@@ -141,6 +161,12 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     assert row["b"] == "pets" and row["difference"] == pytest.approx(1.5 * (0.1 - 0.5))
     assert (row["p"], row["ci_low"], row["n_a"]) == (pytest.approx(expect.p), pytest.approx(expect.ci_low), 3)
     assert {c["b"] for c in s.json()["comparisons"]} == {"pets"}
+    # the same schedule for both: the paired test by seed is there too; per-seed differences 1.5 * (-0.4, -0.33, -0.47)
+    from scipy import stats
+
+    ref = stats.ttest_rel([1.5 * v for v in VIOL["casrl"]], [1.5 * v for v in VIOL["pets"]])
+    assert row["paired"]["n"] == 3 and row["paired"]["difference"] == pytest.approx(-0.6)
+    assert row["paired"]["p"] == pytest.approx(ref.pvalue, rel=1e-9) and row["paired"]["df"] == 2
     assert client.get(f"/experiments/{exp_id}/summary", params={"versus": "maml"}).status_code == 422
 
     r = client.get(f"/experiments/{exp_id}/claims")
@@ -148,6 +174,9 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     by_id = {c["claim"]: c for c in r.json()["claims"]}
     c1 = {(ch["b"], ch["metric"]): ch for ch in by_id["C1"]["checks"]}
     assert c1[("pets", "violation_rate")]["verdict"] == "supports"
+    assert c1[("pets", "violation_rate")]["p"] == pytest.approx(expect.p)  # the verdict's test: Welch
+    assert c1[("pets", "violation_rate")]["paired"]["p"] == pytest.approx(ref.pvalue, rel=1e-9)
+    assert c1[("pets", "violation_rate")]["paired"]["n"] == 3 and c1[("pets", "violation_rate")]["paired_verdict"] == "supports"
     assert c1[("maml", "violation_rate")]["verdict"] == "not run"
     assert by_id["C1"]["verdict"] == "partly not run (2 of 3 checks)"
     c2 = {ch["metric"]: ch for ch in by_id["C2"]["checks"]}
@@ -182,9 +211,31 @@ def test_regions_by_hand(database: Database, settings: Settings) -> None:
         corners = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "corners", "all")
         centre = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "centre", "all")
         high = claims.region_values(s, cache, exp_id, "cartpole", "casrl", "violation_rate", "high:l", "all")
-    assert corners == pytest.approx([0.40, 0.41, 0.42]) and centre == [0.0, 0.0, 0.0]
+    assert corners == pytest.approx({0: 0.40, 1: 0.41, 2: 0.42}) and centre == {0: 0.0, 1: 0.0, 2: 0.0}
     # l at its top value (i = 2): cells (2, 0), (2, 1), (2, 2) -> (corner, 0.2, corner)
-    assert high == pytest.approx([(2 * (0.4 + s_ / 100) + 0.2) / 3 for s_ in range(3)])
+    assert high == pytest.approx({s_: (2 * (0.4 + s_ / 100) + 0.2) / 3 for s_ in range(3)})
+
+
+def test_methods_on_different_schedules_are_not_paired(client: TestClient, database: Database, settings: Settings) -> None:
+    """PCPO's own budget (more adaptive episodes) gives it other episodes at the same seed: Welch only."""
+    base = {k: v for k, v in SPEC.items() if k != "episodes"}  # `episodes` would override every method's budget
+    spec = ExperimentSpec.model_validate({**base, "name": "schedules", "overrides": {**SPEC["overrides"], "adapt_episodes": 2},
+                                          "methods": ["casrl", "pets", {"name": "casrl-no-prior", "overrides": {"adapt_episodes": 3}}]})
+    with database.write() as s:
+        exp_id = create_experiment(s, spec, settings).experiment.id
+    with database.write() as s:
+        for method in ("casrl", "pets", "casrl-no-prior"):
+            for seed in range(3):
+                recs = [{"phase": "adapt", "episode": e, "cell": None, "params": {},
+                         "metrics": {"return": RET[method][seed], "violation_rate": VIOL[method][seed]}} for e in range(2)]
+                write_records(s, exp_id, t.job_id_for(exp_id, "cartpole", method, seed), recs)
+    rows = client.get(f"/experiments/{exp_id}/summary").json()["comparisons"]
+    pairs = {frozenset((c["a"], c["b"])): c["paired"] for c in rows if c["metric"] == "violation_rate"}
+    assert pairs[frozenset(("casrl", "pets"))] is not None and pairs[frozenset(("casrl", "pets"))]["n"] == 3
+    assert pairs[frozenset(("casrl", "casrl-no-prior"))] is None and pairs[frozenset(("pets", "casrl-no-prior"))] is None
+    c2 = next(c for c in client.get(f"/experiments/{exp_id}/claims").json()["claims"] if c["claim"] == "C2")
+    assert all(ch["paired"] is None and ch["paired_verdict"] is None for ch in c2["checks"])
+    assert "– (other schedules)" in client.get(f"/experiments/{exp_id}/claims.md").text
 
 
 # ----------------------------------------------------------------------------- the study's specs
