@@ -359,7 +359,7 @@ def to_markdown(result: dict[str, Any]) -> str:
                     numbers += [f"{pr['n']}, {_num(pr['difference'])} [{_num(pr['ci_low'])}, {_num(pr['ci_high'])}]",
                                 _p(pr["p"]), r["paired_verdict"] or "–"]
             row = [*head, r["metric"], r["a"], r["b"], expected, *numbers]
-            lines.append("| " + " | ".join(str(x) for x in row) + " |")
+            lines.append("| " + " | ".join(str(x).replace("|", "\\|") for x in row) + " |")  # a cell's | would end it
     lines += ["", "Claims:", ""]
     lines += [f"- **{c['claim']}** on {c['env']}: {c['verdict']}. {c['text']}" for c in result["claims"]]
     return "\n".join(lines) + "\n"

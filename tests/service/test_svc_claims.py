@@ -194,6 +194,11 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     md = client.get(f"/experiments/{exp_id}/claims.md")
     assert md.status_code == 200 and md.headers["content-type"].startswith("text/markdown")
     assert "| cartpole | C3 | **reproduced** | violation_rate | casrl @ corners | casrl @ centre | a > b | 3, 3 |" in md.text
+    rows = [ln for ln in md.text.splitlines() if ln.startswith("| cartpole") or ln.startswith("|  |")]
+    header = next(ln for ln in md.text.splitlines() if ln.startswith("| env"))
+    cells = lambda ln: len(ln.replace("\\|", "").split("|"))  # noqa: E731 - escaped pipes stay inside their cell
+    assert rows and all(cells(ln) == cells(header) for ln in rows)  # "|a − b| ≤ 0.25·|b|" does not split a row
+    assert "\\|a − b\\| ≤ 0.25·\\|b\\|" in md.text
 
     # the per-method table: return 11.0 ± t(2) 4.303 * 0.1 / sqrt(3) = ± 0.25; violations 1.5 v = 15 % ± 7.45 %;
     # no episode carries wall_s here, so there is no core-hour figure
