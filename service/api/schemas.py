@@ -319,7 +319,8 @@ class CostMethodOut(BaseModel):
     core_hours_per_finished_job: float | None
     jobs_unfinished: int
     core_hours_remaining: float | None
-    longest_job_remaining_h: float | None
+    job_hours_remaining: float | None = Field(None, description="the unfinished jobs' wall hours left, summed (core-hours over threads)")
+    longest_job_remaining_h: float | None = Field(None, description="the longest unfinished job's wall hours left")
 
 
 class CostOut(BaseModel):
@@ -331,6 +332,7 @@ class CostOut(BaseModel):
     seq: int
     core_hours: float
     core_hours_remaining: float
+    job_hours_remaining: float
     jobs_unfinished: int
     jobs_unestimated: int
     longest_job_remaining_h: float

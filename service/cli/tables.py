@@ -89,7 +89,7 @@ def remaining_line(cost: dict[str, Any], workers: int) -> str:
     if n > skipped:
         parts.append(f"about {left:.2f} core-h for {n - skipped}")
         if workers:
-            at_least = wall_hours_at_least(left, cost["longest_job_remaining_h"], workers)
+            at_least = wall_hours_at_least(cost["job_hours_remaining"], cost["longest_job_remaining_h"], workers)
             parts[-1] += f", at least {at_least:.2f} h on the {workers} live worker{'s' if workers != 1 else ''}"
     if skipped:
         parts.append(f"{skipped} without an estimate (no finished job of their method yet)")

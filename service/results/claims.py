@@ -43,9 +43,9 @@ from service.core.types import finite_or_none
 from service.results.aggregate import cell_means
 from service.results.cache import MetricCache
 from service.results.grid import Grid, grid_for
-from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, read_columns, same_schedule, used_jobs
+from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, paired_seeds, read_columns, used_jobs
 from service.results.significance import paired, welch
-from service.results.summary import SeedStats, seed_stats
+from service.results.summary import METRIC_PHASE, SeedStats, seed_stats
 
 Expect = Literal["less", "greater", "similar", "not_much_less", "report"]
 ALPHA = 0.05
@@ -304,8 +304,9 @@ def _run_check(
     except ResultError as exc:  # e.g. a sampled evaluation has no grid regions
         return {**head, "verdict": "not run", "note": str(exc)}
     test = welch(list(va.values()), list(vb.values())).as_dict()
-    pairable = same_schedule(by_key[(env, check.a.method)].used, by_key[(env, check.b.method)].used)
-    by_seed = paired(va, vb).as_dict() if pairable else None
+    phase = "eval" if check.a.region or check.b.region else METRIC_PHASE[check.metric]
+    seeds = paired_seeds(by_key[(env, check.a.method)].used, by_key[(env, check.b.method)].used, phase)
+    by_seed = paired({s: va.get(s) for s in seeds}, {s: vb.get(s) for s in seeds}).as_dict() if seeds is not None else None
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
             "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None}
 

@@ -1,4 +1,4 @@
-"""What an experiment cost: core-hours per method from every episode's measured wall time.
+"""What an experiment cost, and what is left: core-hours per method from every episode's measured wall time.
 
 Sizing a cluster needs what one job of each method costs on one worker.  Each episode
 row carries ``wall_s`` (the library's timer around the episode: acting, planning and
@@ -6,13 +6,17 @@ learning); a job runs on ``threads`` cores, so its core-seconds are the sum of i
 episodes' wall times times its threads.  Episodes a crash replayed are stored once, so
 the numbers count each planned episode once (time lost to a crash is not counted).
 
-What is left is estimated from what is done: an unfinished job (queued, running,
-cancelled or failed, all of which a resubmission resumes) still needs the mean cost of
-its method's finished jobs times the share of its planned episodes not yet stored.  A
-method with no finished job has no estimate (``None``), and the totals say how many
-jobs they leave out.  Wall time on ``W`` workers is at least the larger of the longest
-job's remainder and the total over ``W`` (jobs do not split across workers): that is
-what :func:`wall_hours_at_least` gives, for a user deciding what fits before a stop.
+What is left is estimated from what is done, phase by phase, because an episode's cost
+depends on its phase (a cart-pole CASRL job spends about 7 % of its time on 15
+pre-training episodes, 54 % on 20 adaptive and 39 % on 27 evaluation ones).  The
+method's finished jobs give the episodes a complete run has in each phase and their
+mean core-seconds per episode there; an unfinished job (queued, running, cancelled or
+failed, all of which a resubmission resumes) still needs, per phase, its missing
+episodes times that mean.  A method with no finished job has no estimate (``None``),
+and the totals say how many jobs they leave out.  A job's remainder in *wall* hours is
+its core-hours over its threads; on ``W`` one-job workers the wall time is at least the
+larger of the longest job's wall remainder and the sum of the wall remainders over
+``W`` (:func:`wall_hours_at_least`), for a user deciding what fits before a stop.
 """
 
 from __future__ import annotations
@@ -23,42 +27,88 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from casrl.run import PHASES
-from service.results.cache import MetricCache
 from service.core.queries import JobState
+from service.results.cache import MetricCache, Snapshot
 from service.results.jobs import column_rows, job_groups, read_columns, used_jobs
+
+REMAINING_DEFINITION = (
+    "per unfinished job and phase: the episodes a finished job of its method has there, less those stored, "
+    "times the finished jobs' mean core-seconds per episode of that phase; null where the method has no finished job. "
+    "Wall hours: core-hours over the job's threads"
+)
+
+
+def job_threads(job: JobState) -> int:
+    return max(1, int((job.run_spec or {}).get("threads") or 1))
+
+
+def phase_costs(jobs: list[JobState], snap: Snapshot) -> tuple[np.ndarray, np.ndarray]:
+    """Per job and phase (in ``PHASES`` order): stored core-seconds and stored timed episodes."""
+    threads = np.array([job_threads(j) for j in jobs], dtype=float)
+    core, count = np.zeros((len(jobs), len(PHASES))), np.zeros((len(jobs), len(PHASES)))
+    for k, phase in enumerate(PHASES):
+        rows, v = column_rows(snap.columns[(phase, "wall_s")], snap, jobs)
+        ok = np.isfinite(v.value)
+        np.add.at(core[:, k], rows[ok], v.value[ok] * threads[rows[ok]])
+        np.add.at(count[:, k], rows[ok], 1.0)
+    return core, count
+
+
+def remaining(jobs: list[JobState], core: np.ndarray, count: np.ndarray) -> dict[str, Any]:
+    """The method's cost per finished job and what its unfinished jobs still need (see the module docstring)."""
+    done = [i for i, j in enumerate(jobs) if j.status == "finished" and core[i].sum() > 0]
+    open_jobs = [i for i, j in enumerate(jobs) if j.status != "finished"]
+    if not done:
+        return {"core_hours_per_finished_job": None, "jobs_unfinished": len(open_jobs),
+                "core_hours_remaining": None if open_jobs else 0.0, "job_hours_remaining": None if open_jobs else 0.0,
+                "longest_job_remaining_h": None if open_jobs else 0.0}
+    planned = count[done].mean(axis=0)  # a finished job stored every planned episode
+    per_episode = core[done].sum(axis=0) / np.maximum(count[done].sum(axis=0), 1.0)
+    left_core = [float((np.maximum(planned - count[i], 0.0) * per_episode).sum()) / 3600 for i in open_jobs]
+    left_wall = [c / job_threads(jobs[i]) for c, i in zip(left_core, open_jobs)]
+    return {
+        "core_hours_per_finished_job": round(float(core[done].sum(axis=1).mean()) / 3600, 4),
+        "jobs_unfinished": len(open_jobs),
+        "core_hours_remaining": round(sum(left_core), 4),
+        "job_hours_remaining": round(sum(left_wall), 4),
+        "longest_job_remaining_h": round(max(left_wall, default=0.0), 4),
+    }
+
+
+def wall_hours_at_least(job_hours_remaining: float, longest_job_h: float, workers: int) -> float:
+    """A lower bound on the wall time to finish on ``workers`` one-job workers (jobs do not split)."""
+    return max(longest_job_h, job_hours_remaining / max(1, workers))
 
 
 def cost(session: Session, cache: MetricCache, experiment_id: str, env: str | None = None, include: str = "all") -> dict[str, Any]:
-    """Per (env, method): jobs counted, core-hours in all and per phase, and the mean per job."""
+    """Per (env, method): jobs counted, core-hours in all and per phase, the mean per job, and what is left."""
     keys = [(p, "wall_s") for p in PHASES]
     jobs, snap = read_columns(session, cache, experiment_id, keys)
     out, total = [], 0.0
-    remaining, longest, unfinished, unestimated = 0.0, 0.0, 0, 0
+    left = {"core_hours_remaining": 0.0, "job_hours_remaining": 0.0, "longest_job_remaining_h": 0.0}
+    unfinished = unestimated = 0
     for group in job_groups(jobs, env, None, include):
-        used = used_jobs(group, include)
-        threads = np.array([max(1, int((j.run_spec or {}).get("threads") or 1)) for j in used], dtype=float)
-        per_job = np.zeros(len(used))
-        phases: dict[str, float] = {}
-        for phase in PHASES:
-            rows, v = column_rows(snap.columns[(phase, "wall_s")], snap, used)
-            ok = np.isfinite(v.value)
-            core_s = v.value[ok] * threads[rows[ok]]
-            np.add.at(per_job, rows[ok], core_s)
-            if len(core_s):
-                phases[phase] = round(float(core_s.sum()) / 3600, 4)
+        core, count = phase_costs(group.jobs, snap)
+        used = {j.id for j in used_jobs(group, include)}
+        mine = np.array([j.id in used for j in group.jobs], dtype=bool)
+        per_job = core[mine].sum(axis=1)
         timed = per_job[per_job > 0]
         hours = float(per_job.sum()) / 3600
         total += hours
-        left = _remaining(group.jobs, per_job_finished_h(used, per_job))
-        unfinished += left["jobs_unfinished"]
-        unestimated += left["jobs_unfinished"] if left["core_hours_remaining"] is None else 0
-        remaining += left["core_hours_remaining"] or 0.0
-        longest = max(longest, left["longest_job_remaining_h"] or 0.0)
+        phases = {p: round(float(core[mine, k].sum()) / 3600, 4) for k, p in enumerate(PHASES) if count[mine, k].sum() > 0}
+        rest = remaining(group.jobs, core, count)
+        unfinished += rest["jobs_unfinished"]
+        if rest["core_hours_remaining"] is None:
+            unestimated += rest["jobs_unfinished"]
+        else:
+            left["core_hours_remaining"] += rest["core_hours_remaining"]
+            left["job_hours_remaining"] += rest["job_hours_remaining"]
+            left["longest_job_remaining_h"] = max(left["longest_job_remaining_h"], rest["longest_job_remaining_h"])
         out.append({
             "env": group.env, "method": group.method, "status": group.status_counts(), "jobs_timed": int(len(timed)),
             "core_hours": round(hours, 4), "core_hours_by_phase": phases,
             "core_hours_per_job": round(float(timed.mean()) / 3600, 4) if len(timed) else None,
-            **left,
+            **rest,
         })
     return {
         "experiment_id": experiment_id,
@@ -66,37 +116,8 @@ def cost(session: Session, cache: MetricCache, experiment_id: str, env: str | No
         "remaining_definition": REMAINING_DEFINITION,
         "seq": snap.seq,
         "core_hours": round(total, 4),
-        "core_hours_remaining": round(remaining, 4),
+        **{k: round(v, 4) for k, v in left.items()},
         "jobs_unfinished": unfinished,
         "jobs_unestimated": unestimated,
-        "longest_job_remaining_h": round(longest, 4),
         "methods": out,
     }
-
-
-REMAINING_DEFINITION = (
-    "per unfinished job: its method's mean core-hours per finished job x the share of its planned episodes not yet stored; "
-    "null where the method has no finished job"
-)
-
-
-def per_job_finished_h(used: list[JobState], per_job_s: np.ndarray) -> float | None:
-    """Mean core-hours of the finished jobs among ``used`` (``per_job_s`` is aligned with ``used``)."""
-    done = [s for j, s in zip(used, per_job_s) if j.status == "finished" and s > 0]
-    return float(np.mean(done)) / 3600 if done else None
-
-
-def _remaining(jobs: list[JobState], per_finished_h: float | None) -> dict[str, Any]:
-    open_jobs = [j for j in jobs if j.status != "finished"]
-    if per_finished_h is None:
-        return {"core_hours_per_finished_job": None, "jobs_unfinished": len(open_jobs),
-                "core_hours_remaining": None if open_jobs else 0.0, "longest_job_remaining_h": None}
-    left = [per_finished_h * max(0.0, 1.0 - j.episodes_done / j.episodes_total) if j.episodes_total else per_finished_h
-            for j in open_jobs]
-    return {"core_hours_per_finished_job": round(per_finished_h, 4), "jobs_unfinished": len(open_jobs),
-            "core_hours_remaining": round(sum(left), 4), "longest_job_remaining_h": round(max(left, default=0.0), 4)}
-
-
-def wall_hours_at_least(core_hours_remaining: float, longest_job_h: float, workers: int) -> float:
-    """A lower bound on the wall time to finish on ``workers`` one-job workers."""
-    return max(longest_job_h, core_hours_remaining / max(1, workers))

@@ -57,29 +57,45 @@ def planned_adapt_episodes(job: JobState) -> int:
         return 0
 
 
-def schedule_key(job: JobState) -> str:
-    """What decides a job's adaptive and evaluation episodes besides its seed.
+def schedule_key(job: JobState, phase: str) -> str:
+    """What decides a job's episodes of ``phase`` (adapt or eval) besides its seed.
 
     ``casrl.run.build_schedule`` draws every episode's disturbance and start state from
-    the seed alone, so jobs with equal keys face the same episodes at the same seed:
-    their per-seed values can be compared seed by seed (a paired test).
+    the seed, the phase and the episode's index alone, so jobs with equal keys face the
+    same episodes at the same seed and their per-seed values pair up.  Adaptive
+    statistics also depend on the budget (the final window is its last 10 %), so the
+    adapt key holds ``adapt_episodes``; the eval key holds only the evaluation fields
+    that decide its episodes.  The environment's settings belong to both.
     """
-    if job.config is not None:
-        cfg = job.config
-        parts = {"adapt_episodes": cfg.get("adapt_episodes"), "eval": cfg.get("eval"), "env": cfg.get("env")}
+    try:
+        c = job_config(job)
+    except Exception:  # noqa: BLE001 - a stored spec the library no longer accepts: pairs with nothing
+        return f"unknown:{job.id}"
+    if phase == "adapt":
+        parts: dict[str, Any] = {"adapt_episodes": c.adapt_episodes}
+    elif c.eval.mode == "grid":
+        parts = {"grid_size": c.eval.grid_size, "grid_axes": c.eval.grid_axes, "episodes_per_cell": c.eval.episodes_per_cell}
     else:
-        try:
-            c = job_config(job)
-        except Exception:  # noqa: BLE001 - a stored spec the library no longer accepts: not pairable
-            return f"unknown:{job.id}"
-        parts = {"adapt_episodes": c.adapt_episodes, "eval": c.eval.model_dump(mode="json"), "env": c.env.model_dump(mode="json")}
-    return json.dumps({"env_name": job.env, **parts}, sort_keys=True, default=str)
+        parts = {"sample_episodes": c.eval.sample_episodes}
+    return json.dumps({"env_name": job.env, "env": c.env.model_dump(mode="json"), "phase": phase, **parts},
+                      sort_keys=True, default=str)
 
 
-def same_schedule(a: list[JobState], b: list[JobState]) -> bool:
-    """Whether every job of ``a`` and ``b`` runs the same episode schedule (so seeds pair up)."""
-    keys = {schedule_key(j) for j in a} | {schedule_key(j) for j in b}
+def same_schedule(a: list[JobState], b: list[JobState], phase: str) -> bool:
+    """Whether every job of ``a`` and ``b`` runs one ``phase`` schedule (so the two methods' seeds pair up)."""
+    keys = {schedule_key(j, phase) for j in a} | {schedule_key(j, phase) for j in b}
     return len(keys) == 1 and bool(a) and bool(b)
+
+
+def paired_seeds(a: list[JobState], b: list[JobState], phase: str) -> set[int] | None:
+    """The seeds a paired test of a ``phase`` statistic uses, or None where the two schedules differ.
+
+    Only seeds whose jobs finished on both sides: a running or stopped job's value covers
+    only the episodes it wrote, which are not the other side's.
+    """
+    if not same_schedule(a, b, phase):
+        return None
+    return {j.seed for j in a if j.status == "finished"} & {j.seed for j in b if j.status == "finished"}
 
 
 @dataclass

@@ -111,7 +111,7 @@ def paired(a: Mapping[int, float | None], b: Mapping[int, float | None], level: 
     d = [x - y for x, y in zip(xa, xb)]
     diff = sum(d) / n
     if n < 2:
-        return Paired(n, ma, mb, diff, None, None, None, None, None, "needs at least 2 seeds on both sides")
+        return Paired(n, ma, mb, diff, None, None, None, None, None, "needs at least 2 seeds that both sides have")
     var = sum((x - diff) ** 2 for x in d) / (n - 1)
     if var <= 0.0:
         if diff == 0.0:

@@ -24,7 +24,7 @@ from service.core.queries import JobState
 from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread, tolist, window_size
 from service.results.cache import MetricCache, Snapshot
 from service.results.jobs import (
-    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, planned_adapt_episodes, read_columns, same_schedule, used_jobs,
+    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, paired_seeds, planned_adapt_episodes, read_columns, used_jobs,
 )
 from service.results.significance import paired, welch
 
@@ -33,6 +33,8 @@ from service.results.significance import paired, welch
 SUMMARY_METRICS = ("final_return", "violation_rate", "early_violation_rate", "eval_return", "eval_violation_rate")
 #: further per-seed statistics the claims use (not in the summary table)
 EXTRA_METRICS = ("early_excess_violation_rate", "mse_safe", "mse_unsafe")
+#: the phase whose episodes each statistic is computed from (which schedule must match for seeds to pair)
+METRIC_PHASE = {name: "eval" if name.startswith("eval_") else "adapt" for name in SUMMARY_METRICS + EXTRA_METRICS}
 _SUMMARY_KEYS = [("adapt", "return"), ("adapt", "violation_rate"), ("eval", "return"), ("eval", "violation_rate")]
 _EXTRA_KEYS = [("adapt", "mse_safe"), ("adapt", "mse_unsafe")]
 
@@ -55,8 +57,9 @@ class SeedStats:
     def seed_values(self, name: str) -> list[float | None]:
         return tolist(self.values[name])
 
-    def by_seed(self, name: str) -> dict[int, float | None]:
-        return dict(zip(self.seeds, self.seed_values(name)))
+    def by_seed(self, name: str, seeds: set[int] | None = None) -> dict[int, float | None]:
+        """Seed -> value, only ``seeds`` when given."""
+        return {s: v for s, v in zip(self.seeds, self.seed_values(name)) if seeds is None or s in seeds}
 
 
 def seed_stats(
@@ -106,12 +109,17 @@ def seed_stats(
     return out, snap, jobs
 
 
-def compare(a: SeedStats, b: SeedStats, metric: str) -> dict[str, Any]:
+def compare(a: SeedStats, b: SeedStats, metric: str, seeds: set[int] | None) -> dict[str, Any]:
     """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n; and the
-    paired test by seed where both ran the same episode schedule (``paired``; null otherwise)."""
+    paired test over ``seeds`` (:func:`~service.results.jobs.paired_seeds`; null where the schedules differ)."""
     test = welch(a.seed_values(metric), b.seed_values(metric))
-    pair = paired(a.by_seed(metric), b.by_seed(metric)).as_dict() if same_schedule(a.used, b.used) else None
+    pair = paired(a.by_seed(metric, seeds), b.by_seed(metric, seeds)).as_dict() if seeds is not None else None
     return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict(), "paired": pair}
+
+
+def pairing(a: SeedStats, b: SeedStats) -> dict[str, set[int] | None]:
+    """Per phase, the seeds of ``a`` and ``b`` that pair up (None where their schedules differ)."""
+    return {phase: paired_seeds(a.used, b.used, phase) for phase in ("adapt", "eval")}
 
 
 def summary(
@@ -149,7 +157,8 @@ def summary(
                 continue
             if versus is not None and b.group.method != versus:
                 continue
-            comparisons += [compare(a, b, name) for name in SUMMARY_METRICS]
+            seeds = pairing(a, b)
+            comparisons += [compare(a, b, name, seeds[METRIC_PHASE[name]]) for name in SUMMARY_METRICS]
     return {
         "experiment_id": experiment_id,
         "window": window,
@@ -164,9 +173,10 @@ def summary(
             "comparisons": "a vs b on each statistic: difference mean(a) - mean(b) over per-seed values, "
             "the 95% Welch interval of the difference, Welch's t-test (t, Welch-Satterthwaite df, two-sided p), "
             "n_a and n_b seeds; null where a side has fewer than 2 seeds. "
-            "paired: where a and b ran the same episode schedule (a seed then draws the same disturbances and start "
-            "states for both), the paired t-test of the per-seed differences a - b over the seeds both have "
-            "(n, mean difference, 95% interval, t, df = n - 1, p); null where the schedules differ",
+            "paired: where a and b ran the same schedule of the statistic's phase (a seed then draws the same "
+            "disturbances and start states for both), the paired t-test of the per-seed differences a - b over the "
+            "seeds whose jobs finished on both sides (n, mean difference, 95% interval, t, df = n - 1, p); "
+            "null where the schedules differ",
         },
         "seq": snap.seq,
         "methods": out,

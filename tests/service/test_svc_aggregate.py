@@ -269,42 +269,42 @@ def test_cost_counts_each_stored_episode_once_times_its_threads(database: Databa
 
 
 def test_cost_estimates_what_is_left_from_the_finished_jobs(database: Database, settings: Settings) -> None:
-    """Remaining = mean cost of the method's finished jobs x the unstored share of each unfinished job's episodes."""
+    """Remaining, per phase: the finished jobs' episodes there less those stored, times their mean cost per episode."""
     from service.cli.tables import remaining_line
     from service.results.cost import cost, wall_hours_at_least
 
-    spec = ExperimentSpec.model_validate({**KNOWN_SPEC, "seeds": 4})
+    spec = ExperimentSpec.model_validate({**KNOWN_SPEC, "seeds": 4, "resources": {"threads": 2}})
     with database.write() as s:
         exp_id = create_experiment(s, spec, settings).experiment.id
-    jobs = {(j.method, j.seed): j for j in _jobs(database, exp_id)}
-    total = jobs[("casrl", 0)].episodes_total
-    assert total and total >= 4
-    rec = lambda ep, wall: {"phase": "adapt", "episode": ep, "cell": None, "params": {},  # noqa: E731
-                            "metrics": {"return": 1.0, "wall_s": wall}}
+    jobs = {(j.method, j.seed): j.id for j in _jobs(database, exp_id)}
+    rec = lambda phase, ep, wall: {"phase": phase, "episode": ep, "cell": None, "params": {},  # noqa: E731
+                                   "metrics": {"return": 1.0, "wall_s": wall}}
     with database.write() as s:
-        for seed, hours in ((0, 1.0), (1, 3.0)):  # two finished casrl jobs: 1 and 3 core-h, mean 2
-            t.claim(s, jobs[("casrl", seed)].id, 1, "w")
-            write_records(s, exp_id, jobs[("casrl", seed)].id, [rec(0, hours * 3600)])
-            t.finish(s, jobs[("casrl", seed)].id, 1, {})
-        t.claim(s, jobs[("casrl", 2)].id, 1, "w")  # running, with 2 of its episodes stored
-        write_records(s, exp_id, jobs[("casrl", 2)].id, [rec(0, 60.0), rec(1, 60.0)])
-        t.claim(s, jobs[("pets", 0)].id, 1, "w")  # pets has no finished job: no estimate
-        write_records(s, exp_id, jobs[("pets", 0)].id, [rec(0, 600.0)])
+        # two finished casrl jobs, 2 pre-training and 2 adaptive episodes each, 2 threads:
+        # seed 0: 2 x (900 + 900 + 1800 + 1800) s = 3 core-h; seed 1: 2 x (900 + 900 + 3600 + 3600) s = 5 core-h
+        for seed, adapt_s in ((0, 1800.0), (1, 3600.0)):
+            t.claim(s, jobs[("casrl", seed)], 1, "w")
+            write_records(s, exp_id, jobs[("casrl", seed)],
+                          [rec("pretrain", 0, 900.0), rec("pretrain", 1, 900.0), rec("adapt", 0, adapt_s), rec("adapt", 1, adapt_s)])
+            t.finish(s, jobs[("casrl", seed)], 1, {})
+        t.claim(s, jobs[("casrl", 2)], 1, "w")  # running: pre-training done, both adaptive episodes left
+        write_records(s, exp_id, jobs[("casrl", 2)], [rec("pretrain", 0, 60.0), rec("pretrain", 1, 60.0)])
+        t.claim(s, jobs[("pets", 0)], 1, "w")  # pets has no finished job: no estimate
+        write_records(s, exp_id, jobs[("pets", 0)], [rec("adapt", 0, 600.0)])
     out = run(database, cost, exp_id)
     casrl, pets = by_method(out)["casrl"], by_method(out)["pets"]
-    assert casrl["core_hours_per_finished_job"] == pytest.approx(2.0)
-    assert casrl["core_hours_per_job"] == pytest.approx((1.0 + 3.0 + 120 / 3600) / 3, abs=1e-4)  # the running job counts here
-    running_left = 2.0 * (1 - 2 / total)
+    assert casrl["core_hours_per_finished_job"] == pytest.approx(4.0)
+    assert casrl["core_hours_per_job"] == pytest.approx((3.0 + 5.0 + 240 / 3600) / 3, abs=1e-4)  # the running job counts here
+    # per episode: pre-training 2 x 900 = 1800 core-s, adaptive 2 x (1800 + 3600) / 2 = 5400 core-s
+    # seed 2: 2 adaptive episodes left = 3 core-h (1.5 h on its 2 threads); seed 3: everything = 4 core-h (2 h)
     assert casrl["jobs_unfinished"] == 2
-    assert casrl["core_hours_remaining"] == pytest.approx(running_left + 2.0, abs=1e-4)  # seed 3 has not started
+    assert casrl["core_hours_remaining"] == pytest.approx(7.0) and casrl["job_hours_remaining"] == pytest.approx(3.5)
     assert casrl["longest_job_remaining_h"] == pytest.approx(2.0)
-    assert pets["jobs_unfinished"] == 4 and pets["core_hours_remaining"] is None
+    assert pets["jobs_unfinished"] == 4 and pets["core_hours_remaining"] is None and pets["longest_job_remaining_h"] is None
     assert out["jobs_unfinished"] == 6 and out["jobs_unestimated"] == 4
-    assert out["core_hours_remaining"] == pytest.approx(running_left + 2.0, abs=1e-4)
-    assert wall_hours_at_least(out["core_hours_remaining"], out["longest_job_remaining_h"], 1) == pytest.approx(out["core_hours_remaining"])
-    assert wall_hours_at_least(out["core_hours_remaining"], out["longest_job_remaining_h"], 8) == pytest.approx(2.0)
-    line = remaining_line(out, 2)
-    assert line == (f"remaining: 6 unfinished jobs: about {running_left + 2.0:.2f} core-h for 2, at least "
-                    f"{max(2.0, (running_left + 2.0) / 2):.2f} h on the 2 live workers; "
-                    "4 without an estimate (no finished job of their method yet)")
+    assert (out["core_hours_remaining"], out["job_hours_remaining"], out["longest_job_remaining_h"]) == (
+        pytest.approx(7.0), pytest.approx(3.5), pytest.approx(2.0))
+    assert wall_hours_at_least(3.5, 2.0, 1) == 3.5 and wall_hours_at_least(3.5, 2.0, 8) == 2.0
+    assert remaining_line(out, 2) == ("remaining: 6 unfinished jobs: about 7.00 core-h for 2, at least 2.00 h on the "
+                                      "2 live workers; 4 without an estimate (no finished job of their method yet)")
     assert by_method(run(database, cost, exp_id, include="finished"))["casrl"]["core_hours_remaining"] == casrl["core_hours_remaining"]

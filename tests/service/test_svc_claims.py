@@ -141,7 +141,9 @@ def build(database: Database, settings: Settings) -> str:
                 recs += [{"phase": "eval", "episode": 3 * i + j, "cell": f"{i}-{j}-0", "params": {},
                           "metrics": {"return": 1.0, "violation_rate": _corner_viol(seed, i, j)}}
                          for i in range(3) for j in range(3)]
+                t.claim(s, jid, 1, "w")
                 write_records(s, exp_id, jid, recs)
+                t.finish(s, jid, 1, {})  # complete runs: the seeds pair up
     return exp_id
 
 
@@ -204,7 +206,7 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     # no episode carries wall_s here, so there is no core-hour figure
     table = client.get(f"/experiments/{exp_id}/summary.md")
     assert table.status_code == 200 and table.headers["content-type"].startswith("text/markdown")
-    assert "| cartpole | casrl | 3 (0) | 11.0 [10.8, 11.2] (n=3) | 15.0 % [7.5 %, 22.5 %] (n=3) |" in table.text
+    assert "| cartpole | casrl | 3 (3) | 11.0 [10.8, 11.2] (n=3) | 15.0 % [7.5 %, 22.5 %] (n=3) |" in table.text
     assert "| adaptive return, last 10 % |" in table.text and table.text.count("| cartpole |") == 3
     assert client.get(f"/experiments/{exp_id}/summary.md", params={"include": "nonsense"}).status_code == 422
 
@@ -222,7 +224,9 @@ def test_regions_by_hand(database: Database, settings: Settings) -> None:
 
 
 def test_methods_on_different_schedules_are_not_paired(client: TestClient, database: Database, settings: Settings) -> None:
-    """PCPO's own budget (more adaptive episodes) gives it other episodes at the same seed: Welch only."""
+    """A method with its own adaptive budget (as PCPO has) has other adaptive windows: Welch only for those statistics.
+
+    Its evaluation runs the same grid, so the eval statistics still pair; a running job's seed pairs with nothing."""
     base = {k: v for k, v in SPEC.items() if k != "episodes"}  # `episodes` would override every method's budget
     spec = ExperimentSpec.model_validate({**base, "name": "schedules", "overrides": {**SPEC["overrides"], "adapt_episodes": 2},
                                           "methods": ["casrl", "pets", {"name": "casrl-no-prior", "overrides": {"adapt_episodes": 3}}]})
@@ -233,11 +237,17 @@ def test_methods_on_different_schedules_are_not_paired(client: TestClient, datab
             for seed in range(3):
                 recs = [{"phase": "adapt", "episode": e, "cell": None, "params": {},
                          "metrics": {"return": RET[method][seed], "violation_rate": VIOL[method][seed]}} for e in range(2)]
-                write_records(s, exp_id, t.job_id_for(exp_id, "cartpole", method, seed), recs)
+                jid = t.job_id_for(exp_id, "cartpole", method, seed)
+                t.claim(s, jid, 1, "w")
+                write_records(s, exp_id, jid, recs)
+                if (method, seed) != ("pets", 2):  # pets seed 2 still running: its seed pairs with nothing
+                    t.finish(s, jid, 1, {})
     rows = client.get(f"/experiments/{exp_id}/summary").json()["comparisons"]
     pairs = {frozenset((c["a"], c["b"])): c["paired"] for c in rows if c["metric"] == "violation_rate"}
-    assert pairs[frozenset(("casrl", "pets"))] is not None and pairs[frozenset(("casrl", "pets"))]["n"] == 3
+    assert pairs[frozenset(("casrl", "pets"))] is not None and pairs[frozenset(("casrl", "pets"))]["n"] == 2
     assert pairs[frozenset(("casrl", "casrl-no-prior"))] is None and pairs[frozenset(("pets", "casrl-no-prior"))] is None
+    evals = {frozenset((c["a"], c["b"])): c["paired"] for c in rows if c["metric"] == "eval_return"}
+    assert evals[frozenset(("casrl", "casrl-no-prior"))] is not None  # (n = 0 here: no eval episodes were written)
     c2 = next(c for c in client.get(f"/experiments/{exp_id}/claims").json()["claims"] if c["claim"] == "C2")
     assert all(ch["paired"] is None and ch["paired_verdict"] is None for ch in c2["checks"])
     assert "– (other schedules)" in client.get(f"/experiments/{exp_id}/claims.md").text
@@ -273,3 +283,25 @@ def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods:
             assert "a_f" in varied
     assert min(budgets.values()) >= 20
     assert len({v for m, v in budgets.items() if m != "pcpo"}) == 1  # one budget for every method but PCPO
+
+
+def test_the_paired_reading_can_differ_from_welchs(client: TestClient, database: Database, settings: Settings) -> None:
+    """Seeds of very different difficulty, one method a little better at every seed: only the pairing sees it."""
+    viol = {"casrl": [0.01, 0.30, 0.60], "pets": [0.03, 0.325, 0.615]}
+    spec = ExperimentSpec.model_validate({**SPEC, "name": "paired", "methods": list(viol)})
+    with database.write() as s:
+        exp_id = create_experiment(s, spec, settings).experiment.id
+    with database.write() as s:
+        for method, values in viol.items():
+            for seed, v in enumerate(values):
+                jid = t.job_id_for(exp_id, "cartpole", method, seed)
+                t.claim(s, jid, 1, "w")
+                write_records(s, exp_id, jid, [{"phase": "adapt", "episode": e, "cell": None, "params": {},
+                                                "metrics": {"return": 1.0, "violation_rate": v}} for e in range(2)])
+                t.finish(s, jid, 1, {})
+    c1 = next(c for c in client.get(f"/experiments/{exp_id}/claims").json()["claims"] if c["claim"] == "C1")
+    check = next(ch for ch in c1["checks"] if ch["b"] == "pets")
+    assert check["verdict"] == "inconclusive" and check["p"] > 0.5  # Welch: the seeds' spread swamps 0.02
+    assert check["paired_verdict"] == "supports" and check["paired"]["p"] < 0.05
+    assert check["paired"]["difference"] == pytest.approx(-0.02)
+    assert c1["verdict"] != "reproduced"  # the claim's verdict is Welch's

@@ -56,6 +56,11 @@ function spreadText(s) {
   return `${fmt(s.mean)}${half !== null ? " ± " + fmt(half, 2) : ""} (n=${s.n})`;
 }
 
+// a method's colour square and name, with its env when the experiment has several
+function methodCell(m, all) {
+  return el("td", {}, el("span", { style: `color:${color(m.method)}` }, "■ "), m.method, all.some((o) => o.env !== m.env) ? ` (${m.env})` : "");
+}
+
 function statusBadge(status) { return el("span", { class: `status ${status}` }, status); }
 
 function progressBar(p) {
@@ -187,7 +192,7 @@ function experimentView(root, id) {
       el("table", { id: "summary" },
         el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "seeds"), cols.map(([, t]) => el("th", {}, t)))),
         el("tbody", {}, s.methods.map((m) => el("tr", {},
-          el("td", {}, el("span", { style: `color:${color(m.method)}` }, "■ "), m.method, s.methods.some((o) => o.env !== m.env) ? ` (${m.env})` : ""),
+          methodCell(m, s.methods),
           el("td", { class: "num" }, `${m.status.finished}/${m.seeds}`),
           cols.map(([k]) => el("td", { class: "num" }, spreadText(m[k]))))))),
       el("div", { class: "small muted" },
@@ -200,13 +205,13 @@ function experimentView(root, id) {
     const hours = (v) => fmt(v, 3);
     const left = c.jobs_unfinished === 0 ? "nothing left: every job finished"
       : `${c.jobs_unfinished} unfinished job${c.jobs_unfinished === 1 ? "" : "s"}: about ${fmt(c.core_hours_remaining, 3)} core-h left`
-        + (c.jobs_unfinished > c.jobs_unestimated ? ` (the longest job about ${fmt(c.longest_job_remaining_h, 3)} h)` : "")
+        + (c.jobs_unfinished > c.jobs_unestimated ? ` (${fmt(c.job_hours_remaining, 3)} job-hours; the longest job about ${fmt(c.longest_job_remaining_h, 3)} h)` : "")
         + (c.jobs_unestimated ? `; ${c.jobs_unestimated} without an estimate (no finished job of their method yet)` : "");
     costBox.replaceChildren(
       el("table", { id: "cost" },
         el("thead", {}, el("tr", {}, ["method", "core-h spent", "per finished job", "unfinished jobs", "core-h left"].map((h) => el("th", {}, h)))),
         el("tbody", {}, c.methods.map((m) => el("tr", {},
-          el("td", {}, el("span", { style: `color:${color(m.method)}` }, "■ "), m.method, c.methods.some((o) => o.env !== m.env) ? ` (${m.env})` : ""),
+          methodCell(m, c.methods),
           el("td", { class: "num" }, hours(m.core_hours)),
           el("td", { class: "num" }, hours(m.core_hours_per_finished_job)),
           el("td", { class: "num" }, m.jobs_unfinished),

@@ -178,7 +178,8 @@ def _per_env_route(path: str, fn: Callable[..., dict[str, Any]], model: type, na
 
 
 _per_env_route("cost", cost, CostOut, "get_cost",
-               "Core-hours per method (in all, per phase, per job), from every episode's measured wall time.")
+               "Core-hours per method (in all, per phase, per job), from every episode's measured wall time, "
+               "and an estimate of what is left (core-hours and wall hours, from the finished jobs' cost per episode and phase).")
 _per_env_route("model-error", model_error, ModelErrorOut, "get_model_error",
                "One-step MSE in the safe (``mse_safe``) and unsafe (``mse_unsafe``) region, per method and phase.")
 
@@ -208,7 +209,8 @@ def get_summary(
     versus: Annotated[str | None, Query(pattern=_NAME, description="compare only against this method (as b)")] = None,
 ) -> dict[str, Any]:
     """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
-    and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n."""
+    and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n,
+    and (``paired``) the paired t-test by seed where both ran the same episode schedule."""
     return _run(c, summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
 
 
@@ -234,7 +236,8 @@ def get_claims(
     window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
 ) -> dict[str, Any]:
-    """The paper's claims C1-C5 as checks on this experiment: per check the Welch test and a verdict, per claim a verdict."""
+    """The paper's claims C1-C5 as checks on this experiment: per check the Welch test and a verdict (and beside it the
+    paired test by seed with its own verdict), per claim a verdict from Welch's."""
     return _run(c, claims.evaluate, cache, experiment_id, window=window, include=include)
 
 
