@@ -173,6 +173,14 @@ def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp
         if keep:
             Path(keep).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(shot, keep)
+        # a new seed on a queue no worker serves: its jobs stay unfinished (a finished seed's run would be reused),
+        # and a method with no finished job in this experiment has no estimate
+        waiting = httpx.post(f"{api}/experiments", json={**SPEC, "name": "dashboard-waiting", "seeds": [7],
+                                                         "resources": {"threads": 1, "queue": "unserved"}}, timeout=60).json()
+        driver.get(f"{api}/#/experiments/{waiting['id']}")
+        wait.until(lambda d: "dashboard-waiting" in d.find_element(By.TAG_NAME, "h1").text)
+        left = wait.until(lambda d: [e.text for e in d.find_elements(By.ID, "cost-left") if e.text.startswith("2 unfinished")])
+        assert left[0].startswith("2 unfinished jobs: 2 without an estimate (no finished job of their method yet)"), left
         errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors
     finally:

@@ -203,10 +203,14 @@ function experimentView(root, id) {
 
   function renderCost(c) {
     const hours = (v) => fmt(v, 3);
-    const left = c.jobs_unfinished === 0 ? "nothing left: every job finished"
-      : `${c.jobs_unfinished} unfinished job${c.jobs_unfinished === 1 ? "" : "s"}: about ${fmt(c.core_hours_remaining, 3)} core-h left`
-        + (c.jobs_unfinished > c.jobs_unestimated ? ` (${fmt(c.job_hours_remaining, 3)} job-hours; the longest job about ${fmt(c.longest_job_remaining_h, 3)} h)` : "")
-        + (c.jobs_unestimated ? `; ${c.jobs_unestimated} without an estimate (no finished job of their method yet)` : "");
+    const n = c.jobs_unfinished, estimated = c.jobs_unfinished - c.jobs_unestimated;
+    const parts = [];
+    if (estimated > 0) {
+      parts.push(`about ${fmt(c.core_hours_remaining, 3)} core-h left for ${estimated} `
+        + `(${fmt(c.job_hours_remaining, 3)} job-hours; the longest job about ${fmt(c.longest_job_remaining_h, 3)} h)`);
+    }
+    if (c.jobs_unestimated > 0) parts.push(`${c.jobs_unestimated} without an estimate (no finished job of their method yet)`);
+    const left = n === 0 ? "nothing left: every job finished" : `${n} unfinished job${n === 1 ? "" : "s"}: ${parts.join("; ")}`;
     costBox.replaceChildren(
       el("table", { id: "cost" },
         el("thead", {}, el("tr", {}, ["method", "core-h spent", "per finished job", "unfinished jobs", "core-h left"].map((h) => el("th", {}, h)))),
@@ -217,7 +221,7 @@ function experimentView(root, id) {
           el("td", { class: "num" }, m.jobs_unfinished),
           el("td", { class: "num" }, hours(m.core_hours_remaining)))))),
       el("div", { id: "cost-left", class: "small muted" }, `${left}. Core-hours: measured episode wall time × threads; `,
-        "what is left: each unfinished job's unstored share of its method's mean finished job."),
+        "what is left: per phase, each unfinished job's missing episodes times its method's finished jobs' mean cost per episode."),
     );
   }
 
