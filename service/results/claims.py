@@ -43,7 +43,7 @@ from service.core.types import finite_or_none
 from service.results.aggregate import cell_means
 from service.results.cache import MetricCache
 from service.results.grid import Grid, grid_for
-from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, paired_seeds, read_columns, used_jobs
+from service.results.jobs import DEFAULT_WINDOW, ResultError, column_rows, job_groups, read_columns, used_jobs
 from service.results.significance import paired, welch
 from service.results.summary import METRIC_PHASE, SeedStats, seed_stats
 
@@ -305,7 +305,7 @@ def _run_check(
         return {**head, "verdict": "not run", "note": str(exc)}
     test = welch(list(va.values()), list(vb.values())).as_dict()
     phase = "eval" if check.a.region or check.b.region else METRIC_PHASE[check.metric]
-    seeds = paired_seeds(by_key[(env, check.a.method)].used, by_key[(env, check.b.method)].used, phase)
+    seeds = by_key[(env, check.a.method)].paired_seeds(by_key[(env, check.b.method)], phase)
     by_seed = paired({s: va.get(s) for s in seeds}, {s: vb.get(s) for s in seeds}).as_dict() if seeds is not None else None
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
             "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None}

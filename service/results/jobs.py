@@ -81,23 +81,6 @@ def schedule_key(job: JobState, phase: str) -> str:
                       sort_keys=True, default=str)
 
 
-def same_schedule(a: list[JobState], b: list[JobState], phase: str) -> bool:
-    """Whether every job of ``a`` and ``b`` runs one ``phase`` schedule (so the two methods' seeds pair up)."""
-    keys = {schedule_key(j, phase) for j in a} | {schedule_key(j, phase) for j in b}
-    return len(keys) == 1 and bool(a) and bool(b)
-
-
-def paired_seeds(a: list[JobState], b: list[JobState], phase: str) -> set[int] | None:
-    """The seeds a paired test of a ``phase`` statistic uses, or None where the two schedules differ.
-
-    Only seeds whose jobs finished on both sides: a running or stopped job's value covers
-    only the episodes it wrote, which are not the other side's.
-    """
-    if not same_schedule(a, b, phase):
-        return None
-    return {j.seed for j in a if j.status == "finished"} & {j.seed for j in b if j.status == "finished"}
-
-
 @dataclass
 class Group:
     env: str

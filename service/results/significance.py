@@ -40,6 +40,13 @@ class Welch:
         return asdict(self)
 
 
+def _t_test(diff: float, se: float, df: float, level: float) -> tuple[float, float, float, float, float]:
+    """(ci_low, ci_high, t, df, p) of a difference with standard error ``se``: the part both tests share."""
+    t = diff / se
+    half = t_quantile_two_sided(df, level) * se
+    return diff - half, diff + half, t, df, t_two_sided_p(t, df)
+
+
 def _clean(values: Iterable[float | None]) -> list[float]:
     return [float(v) for v in values if v is not None and math.isfinite(float(v))]
 
@@ -67,11 +74,8 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
         if diff == 0.0:
             return Welch(na, nb, ma, mb, diff, diff, diff, None, None, None, "the same constant on both sides: no test")
         return Welch(na, nb, ma, mb, diff, diff, diff, None, None, 0.0, "no spread across seeds on either side: p = 0")
-    se = math.sqrt(se2)
     df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1))
-    t = diff / se
-    half = t_quantile_two_sided(df, level) * se
-    return Welch(na, nb, ma, mb, diff, diff - half, diff + half, t, df, t_two_sided_p(t, df))
+    return Welch(na, nb, ma, mb, diff, *_t_test(diff, math.sqrt(se2), df, level))
 
 
 @dataclass(frozen=True)
@@ -117,10 +121,7 @@ def paired(a: Mapping[int, float | None], b: Mapping[int, float | None], level: 
         if diff == 0.0:
             return Paired(n, ma, mb, diff, diff, diff, None, None, None, "the same difference at every seed: zero")
         return Paired(n, ma, mb, diff, diff, diff, None, None, 0.0, "the same difference at every seed: p = 0")
-    se = math.sqrt(var / n)
-    t, df = diff / se, float(n - 1)
-    half = t_quantile_two_sided(df, level) * se
-    return Paired(n, ma, mb, diff, diff - half, diff + half, t, df, t_two_sided_p(t, df))
+    return Paired(n, ma, mb, diff, *_t_test(diff, math.sqrt(var / n), float(n - 1), level))
 
 
 __all__ = ["Paired", "Welch", "paired", "welch"]

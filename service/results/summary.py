@@ -14,7 +14,7 @@ Definitions (also in ``docs/service.md``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,7 @@ from service.core.queries import JobState
 from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread, tolist, window_size
 from service.results.cache import MetricCache, Snapshot
 from service.results.jobs import (
-    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, paired_seeds, planned_adapt_episodes, read_columns, used_jobs,
+    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, planned_adapt_episodes, read_columns, schedule_key, used_jobs,
 )
 from service.results.significance import paired, welch
 
@@ -49,6 +49,7 @@ class SeedStats:
     early: tuple[int, int]
     final: tuple[int, int]
     values: dict[str, np.ndarray]
+    _schedules: dict[str, set[str]] = field(default_factory=dict, repr=False)  # phase -> schedule keys, computed once
 
     @property
     def seeds(self) -> list[int]:
@@ -56,6 +57,21 @@ class SeedStats:
 
     def seed_values(self, name: str) -> list[float | None]:
         return tolist(self.values[name])
+
+    def schedules(self, phase: str) -> set[str]:
+        if phase not in self._schedules:
+            self._schedules[phase] = {schedule_key(j, phase) for j in self.used}
+        return self._schedules[phase]
+
+    def paired_seeds(self, other: SeedStats, phase: str) -> set[int] | None:
+        """The seeds a paired test of a ``phase`` statistic uses, or None where the two schedules differ.
+
+        Only seeds whose jobs finished on both sides: a running or stopped job's value covers
+        only the episodes it wrote, which are not the other side's.
+        """
+        if not self.used or not other.used or len(self.schedules(phase) | other.schedules(phase)) != 1:
+            return None
+        return {j.seed for j in self.used if j.status == "finished"} & {j.seed for j in other.used if j.status == "finished"}
 
     def by_seed(self, name: str, seeds: set[int] | None = None) -> dict[int, float | None]:
         """Seed -> value, only ``seeds`` when given."""
@@ -111,7 +127,7 @@ def seed_stats(
 
 def compare(a: SeedStats, b: SeedStats, metric: str, seeds: set[int] | None) -> dict[str, Any]:
     """``a`` vs ``b`` on one per-seed statistic: difference a - b, 95 % interval, Welch p, n; and the
-    paired test over ``seeds`` (:func:`~service.results.jobs.paired_seeds`; null where the schedules differ)."""
+    paired test over ``seeds`` (:meth:`SeedStats.paired_seeds`; null where the schedules differ)."""
     test = welch(a.seed_values(metric), b.seed_values(metric))
     pair = paired(a.by_seed(metric, seeds), b.by_seed(metric, seeds)).as_dict() if seeds is not None else None
     return {"env": a.group.env, "metric": metric, "a": a.group.method, "b": b.group.method, **test.as_dict(), "paired": pair}
@@ -119,7 +135,7 @@ def compare(a: SeedStats, b: SeedStats, metric: str, seeds: set[int] | None) -> 
 
 def pairing(a: SeedStats, b: SeedStats) -> dict[str, set[int] | None]:
     """Per phase, the seeds of ``a`` and ``b`` that pair up (None where their schedules differ)."""
-    return {phase: paired_seeds(a.used, b.used, phase) for phase in ("adapt", "eval")}
+    return {phase: a.paired_seeds(b, phase) for phase in ("adapt", "eval")}
 
 
 def summary(
