@@ -5,7 +5,7 @@ learned (h + g) and prior (h) rollouts, CVaR.  Models are freshly initialised (s
 does not depend on the weights).  In the same run a plain matmul measures the machine's
 attainable GFLOP/s, so the printed ratio survives drift on shared machines.
 
-    python bench/planning.py [--threads 1 2] [--dtype auto float32 bfloat16] [--steps 10]
+    python bench/planning.py [--threads 1 2] [--dtype auto float32 bfloat16] [--steps 10] [--device cpu|cuda]
 
 Besides wall-clock ms it reports the process CPU ms per step (less sensitive to other
 jobs on a shared machine than wall time; with T threads it is at most T x wall), and a
@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from casrl import RunSpec
+from casrl.device import select_device
 from casrl.models.anp import PlanningDecoder
 from casrl.models.ensemble import PlanningEnsemble
 from casrl.registry import make_env, make_task, method_class
@@ -44,17 +45,29 @@ COMPONENTS = [
 ]
 
 
+def sync(device: torch.device) -> None:
+    """Wait for queued kernels: a CUDA timing without it measures only the launches."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 @contextmanager
-def timed_components(totals: dict[str, float]):
-    """Accumulate wall seconds spent in each component while the block runs."""
+def timed_components(totals: dict[str, float], device: torch.device = torch.device("cpu")):
+    """Accumulate wall seconds spent in each component while the block runs.
+
+    On CUDA every component is synchronised before and after, so the breakdown is
+    serialised (slower than the untimed step) and only its shares are meaningful.
+    """
     saved = []
     for cls, name, key in COMPONENTS:
         orig = getattr(cls, name)
         saved.append((cls, name, orig))
 
         def wrapper(*args, _orig=orig, _key=key, **kwargs):
+            sync(device)
             t0 = time.perf_counter()
             out = _orig(*args, **kwargs)
+            sync(device)
             totals[_key] += time.perf_counter() - t0
             return out
 
@@ -71,13 +84,16 @@ REFERENCE = {
 }
 
 
-def matmul_gflops(dtype: torch.dtype, n: int = 10_000, k: int = 128, reps: int = 50) -> float:
-    a, w = torch.randn(n, k, dtype=dtype), torch.randn(k, k, dtype=dtype)
+def matmul_gflops(dtype: torch.dtype, n: int = 10_000, k: int = 128, reps: int = 50,
+                  device: torch.device = torch.device("cpu")) -> float:
+    a, w = torch.randn(n, k, dtype=dtype, device=device), torch.randn(k, k, dtype=dtype, device=device)
     for _ in range(5):
         a @ w
+    sync(device)
     t0 = time.perf_counter()
     for _ in range(reps):
         a @ w
+    sync(device)
     return 2 * n * k * k * reps / (time.perf_counter() - t0) / 1e9
 
 
@@ -97,7 +113,8 @@ def planner_flops(cfg, in_dim: int, obs_dim: int) -> float:
 
 
 def bench(
-    env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None, planner: str = "reference"
+    env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None, planner: str = "reference",
+    device: torch.device = torch.device("cpu"),
 ) -> dict:
     torch.set_num_threads(threads)
     if planner == "reference":
@@ -107,7 +124,7 @@ def bench(
     cfg = resolve_config(spec)
     task = make_task(env_name)
     env = make_env(env_name)
-    m = method_class(method)(cfg, task, torch.device("cpu"), 0)
+    m = method_class(method)(cfg, task, device, 0)  # act() returns numpy: every timed step ends synchronised
     # pretend the models are trained so the full h + g path (with prior rollout) runs
     for flag in ("h_trained", "g_ready", "trained"):
         if hasattr(m, flag):
@@ -128,7 +145,7 @@ def bench(
         cpu.append(time.process_time() - c0)
     ms = 1000 * float(np.median(times))
     totals: dict[str, float] = defaultdict(float)
-    with timed_components(totals) if method.startswith("casrl") else contextlib.nullcontext():
+    with timed_components(totals, device) if method.startswith("casrl") else contextlib.nullcontext():
         t0 = time.perf_counter()
         m.act(obs, "adapt")
         total = time.perf_counter() - t0
@@ -138,7 +155,7 @@ def bench(
     nominal = method.startswith("casrl") and method != "casrl-no-prior" and planner == "reference"
     flops = planner_flops(cfg, m.in_dim, task.obs_dim) if nominal else None
     return {
-        "env": env_name, "method": method, "planner": planner, "threads": threads, "dtype": dtype,
+        "env": env_name, "method": method, "planner": planner, "device": str(device), "threads": threads, "dtype": dtype,
         "compute_dtype": str(m.planner.compute_dtype).replace("torch.", ""),
         "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
         "cpu_ms_per_step_median": round(1000 * float(np.median(cpu)), 1),
@@ -168,29 +185,34 @@ def main() -> None:
     ap.add_argument("--reference-steps", type=int, default=2, help="steps of the same-run reference (with --planner study)")
     ap.add_argument("--methods", nargs="+", default=["casrl"],
                     help="model-based methods to time, e.g. casrl casrl-no-prior pets maml")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (the matmul baseline runs on it too)")
     args = ap.parse_args()
-    print(f"config: planner={args.planner} reference={REFERENCE} env={args.env}")
+    device = select_device(args.device)
+    print(f"config: planner={args.planner} reference={REFERENCE} env={args.env} device={device}")
     print(f"machine: {platform.processor() or platform.machine()}, os.cpu_count()={os.cpu_count()}, torch {torch.__version__}")
     print(f"cpu flags: {' '.join(cpu_flags())}")
+    if device.type == "cuda":
+        print(f"gpu: {torch.cuda.get_device_name(device)}, torch CUDA {torch.version.cuda}")
     results = []
     for threads in args.threads:
         torch.set_num_threads(threads)
-        base = {"float32": matmul_gflops(torch.float32), "bfloat16": matmul_gflops(torch.bfloat16)}
+        base = {dt: matmul_gflops(getattr(torch, dt), device=device) for dt in ("float32", "bfloat16")}
         print(f"threads={threads} matmul GFLOP/s: {base}")
         for method in args.methods:
             for dtype in args.dtype:
-                r = bench(args.env, threads, dtype, args.steps, method=method, planner=args.planner)
+                r = bench(args.env, threads, dtype, args.steps, method=method, planner=args.planner, device=device)
                 r["matmul_gflops_same_dtype"] = round(base[r["compute_dtype"]], 1)
                 if r["achieved_gflops"] is not None:
                     r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
                 if args.planner == "study":
-                    ref = bench(args.env, threads, dtype, args.reference_steps, method=method, planner="reference")
+                    ref = bench(args.env, threads, dtype, args.reference_steps, method=method, planner="reference",
+                                device=device)
                     r["reference_ms_per_step_median"] = ref["ms_per_step_median"]
                     r["fraction_of_reference"] = round(r["ms_per_step_median"] / ref["ms_per_step_median"], 4)
                 print(r)
                 results.append(r)
     best2 = min((r["ms_per_step_median"] for r in results if r["threads"] == 2 and r["method"] == "casrl"), default=None)
-    print(json.dumps({"benchmark": "planning", "planner": args.planner, "cpu_flags": cpu_flags(),
+    print(json.dumps({"benchmark": "planning", "planner": args.planner, "device": str(device), "cpu_flags": cpu_flags(),
                       "best_ms_2_threads": best2, "results": results}))
 
 
