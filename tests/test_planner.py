@@ -1,11 +1,12 @@
 """The planner on problems whose answers are known."""
 
+import pytest
 import torch
 
 from casrl.envs.task import TaskSpec
 from casrl.planning.cem import CEM, CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
-from casrl.planning.rollout import ParticleLayout, sample_trajectories
+from casrl.planning.rollout import JointStep, ParticleLayout, sample_trajectories
 
 GOAL = torch.tensor([1.0, 0.0])
 OBSTACLE, RADIUS = torch.tensor([0.5, 0.0]), 0.2
@@ -116,3 +117,37 @@ def test_layout_round_trip():
     layout = ParticleLayout(pop=4, particles=6, members=2)
     x = torch.randn(4, 6, 3)
     assert torch.equal(layout.to_candidates(layout.to_members(x)), x)
+
+
+class IncrementTask(PointTask):
+    """Reward = how far the step moved x (so it reads the step's *input* state); unsafe past x = 5."""
+
+    def reward(self, obs, act, next_obs):
+        return next_obs[..., 0] - obs[..., 0] + 0.0 * act[..., 0]
+
+    def unsafe(self, obs):
+        return obs[..., 0] > 5.0
+
+
+@pytest.mark.parametrize("joint", [False, True])
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_rewards_and_unsafe_flags_score_each_step_from_its_own_input_and_output(joint, shuffle):
+    """Scored after the horizon loop, each step must still see the state it started from (shuffled or not)."""
+    layout = ParticleLayout(pop=3, particles=6, members=3)
+    offsets = torch.arange(layout.members, dtype=torch.float32).view(-1, 1, 1)
+    plain = _member_offset_step(layout)
+    step = JointStep(lambda both, act, m: both + offsets) if joint else plain
+    roll = sample_trajectories(torch.zeros(2), torch.zeros(3, 10, 2), IncrementTask(), step, layout, joint,
+                               shuffle_each_step=shuffle, generator=torch.Generator().manual_seed(0))
+    r = roll.rewards  # (pop, P, H): a step adds the offset of the member that runs the row, read off its input
+    member = layout.to_candidates(offsets.expand(layout.members, layout.rows, 1))  # (pop, P, 1)
+    assert torch.equal(r, member.expand_as(r))
+    assert torch.equal(roll.unsafe[..., -1], roll.final[..., 0] > 5.0)
+    if not shuffle:  # TS-inf: a row is one particle all along, so its x is the running sum
+        x = r.cumsum(-1)
+        assert torch.equal(roll.unsafe, x > 5.0)
+        assert torch.equal(roll.final[..., 0], x[..., -1])
+    else:  # TS-1: particles change rows, so the running sum is not the final x
+        assert not torch.equal(roll.final[..., 0], r.sum(-1))
+    if joint:  # the prior rows take the same steps from the same start, shuffled by the same permutations
+        assert torch.equal(roll.prior_unsafe, roll.unsafe)

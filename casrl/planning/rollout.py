@@ -172,10 +172,8 @@ def sample_trajectories(
     E, M = layout.members, layout.rows
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
     prior = state.clone() if with_prior else None
-    rewards = torch.empty(horizon, E, M, device=actions.device)
-    unsafe = torch.empty(horizon, E, M, dtype=torch.bool, device=actions.device)
-    prior_unsafe = torch.empty(horizon, E, M, dtype=torch.bool, device=actions.device) if with_prior else None
     n_part = E * per
+    acts, pre, post, prior_post = [], [], [], []
     for t in range(horizon):
         act = layout.broadcast_candidates(actions[:, t], per)
         if shuffle_each_step:
@@ -184,11 +182,14 @@ def sample_trajectories(
             if prior is not None:
                 prior = layout.to_members(layout.to_candidates(prior, per)[:, perm], per)
         nxt, prior_nxt = step(state, prior, act)
-        rewards[t] = task.reward(state, act, nxt)
-        unsafe[t] = task.unsafe(nxt)
-        if prior_unsafe is not None and prior_nxt is not None:
-            prior_unsafe[t] = task.unsafe(prior_nxt)
+        acts.append(act), pre.append(state), post.append(nxt)
+        if prior_nxt is not None:
+            prior_post.append(prior_nxt)
         state, prior = nxt, prior_nxt
+    nxt_all = torch.stack(post)
+    rewards = _rewards(task, torch.stack(pre), torch.stack(acts), nxt_all)
+    unsafe = task.unsafe(nxt_all)
+    prior_unsafe = task.unsafe(torch.stack(prior_post)) if with_prior and prior_post else None
 
     def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, E * per, H)
         return layout.to_candidates(x.permute(1, 2, 0), per)
@@ -201,6 +202,17 @@ def sample_trajectories(
         learned_per=per,
         prior_per=per,
     )
+
+
+def _rewards(task: TaskSpec, pre: torch.Tensor, act: torch.Tensor, post: torch.Tensor) -> torch.Tensor:
+    """Every horizon step's reward at once (float32), from ``(H, E, N, .)`` stacks of the rollout.
+
+    Why after the loop, with the unsafe test likewise: both are a dozen pointwise
+    operations on a few hundred elements; inside the horizon loop each costs a dispatch
+    per step, over the stacked trajectory one in all.  Both are elementwise over the
+    leading dimensions, so the values are the per-step ones, bit for bit.
+    """
+    return task.reward(pre, act, post).float()
 
 
 def _sample_joint(
@@ -225,25 +237,29 @@ def _sample_joint(
         blocks.append(at.expand(horizon, E, pop, pp, A).reshape(horizon, E, layout.prior_rows, A))
     acts = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 2)
     state = obs0.to(actions.dtype).expand(E, R, -1).contiguous()
-    rewards = torch.empty(horizon, E, M, device=actions.device)
-    unsafe = torch.empty(horizon, E, R, dtype=torch.bool, device=actions.device)
 
     def shuffle(x: torch.Tensor, perm: torch.Tensor, per: int) -> torch.Tensor:
         return layout.to_members(layout.to_candidates(x, per)[:, perm], per)
 
+    # every step's input and output state, scored after the loop (see _rewards); without
+    # shuffling a step's input is the previous step's output, so one stack holds both
+    traj, pre = [state], []
     for t in range(horizon):
-        act = acts[t]
         if shuffle_each_step:
             perm = torch.randperm(layout.particles, generator=generator, device=actions.device)
             parts = [shuffle(state[:, :M], perm, lp)] + ([shuffle(state[:, M:], perm, pp)] if with_prior else [])
             state = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
+            pre.append(state)
         if t == 0 and step.first is not None:
             nxt = step.first(obs0, actions[:, 0], layout, with_prior)
         else:
-            nxt = step.fn(state, act, M)
-        rewards[t] = task.reward(state[:, :M], act[:, :M], nxt[:, :M])
-        unsafe[t] = task.unsafe(nxt)
+            nxt = step.fn(state, acts[t], M)
+        traj.append(nxt)
         state = nxt
+    states = torch.stack(traj)  # (H + 1, E, R, D)
+    before = torch.stack(pre)[:, :, :M] if shuffle_each_step else states[:-1, :, :M]
+    rewards = _rewards(task, before, acts[:, :, :M], states[1:, :, :M])
+    unsafe = task.unsafe(states[1:])  # learned and prior rows in one test
 
     def cand(x: torch.Tensor, per: int) -> torch.Tensor:  # (H, E, pop * per) -> (pop, E * per, H)
         return layout.to_candidates(x.permute(1, 2, 0), per)
