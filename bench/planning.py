@@ -150,6 +150,11 @@ def bench(
         m.act(obs, "adapt")
         total = time.perf_counter() - t0
     breakdown = {k: round(1000 * totals[k], 1) for _, _, k in COMPONENTS}
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        m.act(obs, "adapt")
+    # aten operations dispatched in one control step (views included): the step's fixed cost, which
+    # unlike its wall time does not drift with the load on a shared machine
+    ops = sum(e.count for e in prof.key_averages())
     breakdown["other"] = round(1000 * total - sum(breakdown.values()), 1)
     # the FLOP model counts h on learned + prior rows and g on learned rows: the CASRL family
     nominal = method.startswith("casrl") and method != "casrl-no-prior" and planner == "reference"
@@ -160,7 +165,7 @@ def bench(
         "ms_per_step_median": round(ms, 1), "ms_per_step_min": round(1000 * min(times), 1),
         "cpu_ms_per_step_median": round(1000 * float(np.median(cpu)), 1),
         "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1) if flops else None,
-        "breakdown_ms": breakdown,
+        "breakdown_ms": breakdown, "aten_ops_per_step": ops,
     }
 
 
