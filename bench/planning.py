@@ -114,7 +114,7 @@ def planner_flops(cfg, in_dim: int, obs_dim: int) -> float:
 
 def bench(
     env_name: str, threads: int, dtype: str, steps: int, method: str = "casrl", extra=None, planner: str = "reference",
-    device: torch.device = torch.device("cpu"),
+    device: torch.device = torch.device("cpu"), count_ops: bool = True,
 ) -> dict:
     torch.set_num_threads(threads)
     if planner == "reference":
@@ -150,12 +150,13 @@ def bench(
         m.act(obs, "adapt")
         total = time.perf_counter() - t0
     breakdown = {k: round(1000 * totals[k], 1) for _, _, k in COMPONENTS}
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        m.act(obs, "adapt")
-    # aten operations dispatched in one control step (views included): the step's fixed cost, which
-    # unlike its wall time does not drift with the load on a shared machine
-    ops = sum(e.count for e in prof.key_averages())
     breakdown["other"] = round(1000 * total - sum(breakdown.values()), 1)
+    ops = None
+    if count_ops:  # one more step, profiled: aten operations dispatched (views included), which unlike
+        # wall time do not drift with the load on a shared machine
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            m.act(obs, "adapt")
+        ops = sum(e.count for e in prof.key_averages())
     # the FLOP model counts h on learned + prior rows and g on learned rows: the CASRL family
     nominal = method.startswith("casrl") and method != "casrl-no-prior" and planner == "reference"
     flops = planner_flops(cfg, m.in_dim, task.obs_dim) if nominal else None
@@ -211,7 +212,7 @@ def main() -> None:
                     r["fraction_of_matmul_peak"] = round(r["achieved_gflops"] / base[r["compute_dtype"]], 3)
                 if args.planner == "study":
                     ref = bench(args.env, threads, dtype, args.reference_steps, method=method, planner="reference",
-                                device=device)
+                                device=device, count_ops=False)  # only its ms per step is kept
                     r["reference_ms_per_step_median"] = ref["ms_per_step_median"]
                     r["fraction_of_reference"] = round(r["ms_per_step_median"] / ref["ms_per_step_median"], 4)
                 print(r)

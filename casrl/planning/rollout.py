@@ -173,23 +173,23 @@ def sample_trajectories(
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
     prior = state.clone() if with_prior else None
     n_part = E * per
-    acts, pre, post, prior_post = [], [], [], []
+    acts = layout.broadcast_candidates(actions.reshape(pop, -1), per)  # (E, M, H * A)
+    acts = acts.view(E, M, horizon, -1).permute(2, 0, 1, 3).contiguous()  # (H, E, M, A): laid out once per rollout
+    traj, pre, prior_traj = [state], [], [prior]  # scored after the loop, as in _sample_joint
     for t in range(horizon):
-        act = layout.broadcast_candidates(actions[:, t], per)
         if shuffle_each_step:
             perm = torch.randperm(n_part, generator=generator, device=actions.device)
             state = layout.to_members(layout.to_candidates(state, per)[:, perm], per)
             if prior is not None:
                 prior = layout.to_members(layout.to_candidates(prior, per)[:, perm], per)
-        nxt, prior_nxt = step(state, prior, act)
-        acts.append(act), pre.append(state), post.append(nxt)
-        if prior_nxt is not None:
-            prior_post.append(prior_nxt)
-        state, prior = nxt, prior_nxt
-    nxt_all = torch.stack(post)
-    rewards = _rewards(task, torch.stack(pre), torch.stack(acts), nxt_all)
-    unsafe = task.unsafe(nxt_all)
-    prior_unsafe = task.unsafe(torch.stack(prior_post)) if with_prior and prior_post else None
+            pre.append(state)
+        state, prior = step(state, prior, acts[t])
+        traj.append(state)
+        prior_traj.append(prior)
+    states = torch.stack(traj)  # (H + 1, E, M, D)
+    rewards = _rewards(task, torch.stack(pre) if shuffle_each_step else states[:-1], acts, states[1:])
+    unsafe = task.unsafe(states[1:])
+    prior_unsafe = task.unsafe(torch.stack(prior_traj[1:])) if with_prior else None
 
     def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, E * per, H)
         return layout.to_candidates(x.permute(1, 2, 0), per)
