@@ -168,28 +168,27 @@ def sample_trajectories(
     if with_prior and layout.prior_per != layout.learned_per:
         raise ValueError("a plain StepFn rolls learned and prior rows in equal blocks")
     per = layout.learned_per
-    pop, horizon, _ = actions.shape
+    horizon = actions.shape[1]
     E, M = layout.members, layout.rows
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
     prior = state.clone() if with_prior else None
-    n_part = E * per
-    acts = layout.broadcast_candidates(actions.reshape(pop, -1), per)  # (E, M, H * A)
-    acts = acts.view(E, M, horizon, -1).permute(2, 0, 1, 3).contiguous()  # (H, E, M, A): laid out once per rollout
-    traj, pre, prior_traj = [state], [], [prior]  # scored after the loop, as in _sample_joint
+    acts = _row_actions(actions, E, per)  # (H, E, M, A): laid out once per rollout
+    traj, pre, prior_traj = [state], [], []  # scored after the loop, as in _sample_joint
     for t in range(horizon):
         if shuffle_each_step:
-            perm = torch.randperm(n_part, generator=generator, device=actions.device)
-            state = layout.to_members(layout.to_candidates(state, per)[:, perm], per)
+            perm = torch.randperm(E * per, generator=generator, device=actions.device)
+            state = _shuffle(layout, state, perm, per)
             if prior is not None:
-                prior = layout.to_members(layout.to_candidates(prior, per)[:, perm], per)
+                prior = _shuffle(layout, prior, perm, per)
             pre.append(state)
         state, prior = step(state, prior, acts[t])
         traj.append(state)
-        prior_traj.append(prior)
+        if with_prior:
+            prior_traj.append(prior)
     states = torch.stack(traj)  # (H + 1, E, M, D)
     rewards = _rewards(task, torch.stack(pre) if shuffle_each_step else states[:-1], acts, states[1:])
     unsafe = task.unsafe(states[1:])
-    prior_unsafe = task.unsafe(torch.stack(prior_traj[1:])) if with_prior else None
+    prior_unsafe = task.unsafe(torch.stack(prior_traj)) if with_prior else None
 
     def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, E * per, H)
         return layout.to_candidates(x.permute(1, 2, 0), per)
@@ -202,6 +201,18 @@ def sample_trajectories(
         learned_per=per,
         prior_per=per,
     )
+
+
+def _row_actions(actions: torch.Tensor, members: int, per: int) -> torch.Tensor:
+    """``(pop, H, A)`` candidate actions as ``(H, E, pop * per, A)``: every row's action at every step, one copy."""
+    pop, horizon, A = actions.shape
+    at = actions.transpose(0, 1)[:, None, :, None, :]  # (H, 1, pop, 1, A)
+    return at.expand(horizon, members, pop, per, A).reshape(horizon, members, pop * per, A)
+
+
+def _shuffle(layout: ParticleLayout, x: torch.Tensor, perm: torch.Tensor, per: int) -> torch.Tensor:
+    """TS-1: the same permutation of each candidate's particles across members, for ``(E, pop * per, D)`` rows."""
+    return layout.to_members(layout.to_candidates(x, per)[:, perm], per)
 
 
 def _rewards(task: TaskSpec, pre: torch.Tensor, act: torch.Tensor, post: torch.Tensor) -> torch.Tensor:
@@ -226,20 +237,15 @@ def _sample_joint(
     generator: torch.Generator | None,
 ) -> Rollout:
     """:func:`sample_trajectories` for a :class:`JointStep`: learned rows, then prior rows, in one tensor."""
-    pop, horizon, A = actions.shape
+    horizon = actions.shape[1]
     E, M = layout.members, layout.rows
     lp, pp = layout.learned_per, layout.prior_per
     R = M + (layout.prior_rows if with_prior else 0)
     # every step's action for every row, learned rows then prior rows: one copy per rollout
-    at = actions.transpose(0, 1)[:, None, :, None, :]  # (H, 1, pop, 1, A)
-    blocks = [at.expand(horizon, E, pop, lp, A).reshape(horizon, E, M, A)]
+    acts = _row_actions(actions, E, lp)
     if with_prior:
-        blocks.append(at.expand(horizon, E, pop, pp, A).reshape(horizon, E, layout.prior_rows, A))
-    acts = blocks[0] if len(blocks) == 1 else torch.cat(blocks, 2)
+        acts = torch.cat([acts, _row_actions(actions, E, pp)], 2)
     state = obs0.to(actions.dtype).expand(E, R, -1).contiguous()
-
-    def shuffle(x: torch.Tensor, perm: torch.Tensor, per: int) -> torch.Tensor:
-        return layout.to_members(layout.to_candidates(x, per)[:, perm], per)
 
     # every step's input and output state, scored after the loop (see _rewards); without
     # shuffling a step's input is the previous step's output, so one stack holds both
@@ -247,8 +253,8 @@ def _sample_joint(
     for t in range(horizon):
         if shuffle_each_step:
             perm = torch.randperm(layout.particles, generator=generator, device=actions.device)
-            parts = [shuffle(state[:, :M], perm, lp)] + ([shuffle(state[:, M:], perm, pp)] if with_prior else [])
-            state = parts[0] if len(parts) == 1 else torch.cat(parts, 1)
+            state = _shuffle(layout, state, perm, lp) if not with_prior else torch.cat(
+                [_shuffle(layout, state[:, :M], perm, lp), _shuffle(layout, state[:, M:], perm, pp)], 1)
             pre.append(state)
         if t == 0 and step.first is not None:
             nxt = step.first(obs0, actions[:, 0], layout, with_prior)
