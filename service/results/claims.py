@@ -22,7 +22,9 @@ Each check gets a verdict from its 95 % interval (equivalently, the test's p aga
   ``± margin · |mean(b)|``, *contradicts* when it lies wholly outside, else inconclusive;
 * ``not_much_less`` (the paper's "at small cost"): *supports* when the interval's lower
   end is above ``-margin · |mean(b)|``, *contradicts* when its upper end is below it;
-* ``report``: shown for context, no verdict.
+* ``report``: shown for context, no verdict. A check's ``note`` says why it is there; the
+  post-hoc checks (``POST_HOC``) are statistics chosen after a study's data were seen, so
+  they are hypotheses for the next study and never enter a verdict.
 
 A claim is **reproduced** when every check supports it, **not reproduced** when any
 check contradicts it, **partly not run** when a method it needs is not in the
@@ -76,6 +78,7 @@ class Check:
     expect: Expect
     margin: float = 0.0  # for similar / not_much_less, relative to |mean(b)|
     envs: tuple[str, ...] | None = None  # only on these environments
+    note: str = ""  # why the check is there, shown with it (e.g. POST_HOC)
 
     def applies(self, env: str) -> bool:
         return self.envs is None or env in self.envs
@@ -88,6 +91,9 @@ class Claim:
     checks: tuple[Check, ...] = field(default_factory=tuple)
 
 
+#: the note of a report-only check whose statistic was chosen after the data were seen
+POST_HOC = "post hoc: chosen after the cart-pole study's data; a hypothesis, not a verdict"
+
 _C, _NP, _NPT, _NPS = Side("casrl"), Side("casrl-no-prior"), Side("casrl-no-pretrain"), Side("casrl-no-prioritized")
 
 #: The paper's claims (Sections VI-B to VI-D) in measurable form.
@@ -99,6 +105,8 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
             Check("violation_rate", _C, Side("pets"), "less"),
             Check("violation_rate", _C, Side("maml"), "less"),
             Check("final_return", _C, Side("maml"), "greater"),
+            Check("violating_episode_fraction", _C, Side("pets"), "report", note=POST_HOC),
+            Check("violating_episode_fraction", _C, Side("maml"), "report", note=POST_HOC),
         ),
     ),
     Claim(
@@ -109,6 +117,7 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
             # the cut is largest early: (early - overall) violation rate is lower with the prior
             Check("early_excess_violation_rate", _C, _NP, "less"),
             Check("final_return", _C, _NP, "not_much_less", margin=0.1),
+            Check("violating_episode_fraction", _C, _NP, "report", note=POST_HOC),
         ),
     ),
     Claim(
@@ -259,7 +268,8 @@ def evaluate(
                         "env": env,
                         "claim": claim.id,
                         "text": claim.text,
-                        "verdict": claim_verdict([r["verdict"] for r in rows]),
+                        # a report-only check never enters the verdict, not even as "not run"
+                        "verdict": claim_verdict([r["verdict"] for r in rows if r["expect"] != "report"]),
                         "checks": rows,
                     }
                 )
@@ -289,6 +299,7 @@ def _run_check(
         "b": check.b.label,
         "expect": check.expect,
         "margin": check.margin,
+        **({"note": check.note} if check.note else {}),
     }
     missing = [s.method for s in (check.a, check.b) if (env, s.method) not in by_key]
     if missing:
@@ -308,7 +319,8 @@ def _run_check(
     seeds = by_key[(env, check.a.method)].paired_seeds(by_key[(env, check.b.method)], phase)
     by_seed = paired({s: va.get(s) for s in seeds}, {s: vb.get(s) for s in seeds}).as_dict() if seeds is not None else None
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
-            "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None}
+            "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None,
+            **({"note": check.note} if check.note else {})}  # after the test's own (empty) note
 
 
 # ----------------------------------------------------------------------------- markdown
@@ -348,6 +360,8 @@ def to_markdown(result: dict[str, Any]) -> str:
         for i, r in enumerate(c["checks"]):
             head = [c["env"], c["claim"], f"**{c['verdict']}**"] if i == 0 else ["", "", ""]
             expected = _EXPECT_TEXT[r["expect"]].format(m=r["margin"])
+            if r["expect"] == "report" and r.get("note") and r["verdict"] != "not run":
+                expected = f"(context; {r['note']})"
             if r["verdict"] == "not run":
                 numbers = ["–", "–", "–", "–", "–", f"not run: {r.get('note', '')}", "–", "–", "–"]
             else:
@@ -366,4 +380,4 @@ def to_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["ALPHA", "PAPER_CLAIMS", "Check", "Claim", "Side", "check_verdict", "claim_verdict", "evaluate", "region_values", "to_markdown"]
+__all__ = ["ALPHA", "PAPER_CLAIMS", "POST_HOC", "Check", "Claim", "Side", "check_verdict", "claim_verdict", "evaluate", "region_values", "to_markdown"]

@@ -10,6 +10,9 @@ Definitions (also in ``docs/service.md``):
 * **early violation rate**: the same over the first ``ceil(window · E)`` adaptive
   episodes: the safety cost of adapting, which CASRL aims to keep low.
 * **eval return / violation rate**: per seed, the mean over its evaluation episodes.
+* **violating-episode fraction** (claims only): per seed, the fraction of its adaptive
+  episodes with at least one unsafe step. It tells "violates in fewer episodes" apart
+  from "violates for fewer steps", which the violation rate mixes.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from service.results.significance import paired, welch
 #: the summary's per-seed statistics, in table order
 SUMMARY_METRICS = ("final_return", "violation_rate", "early_violation_rate", "eval_return", "eval_violation_rate")
 #: further per-seed statistics the claims use (not in the summary table)
-EXTRA_METRICS = ("early_excess_violation_rate", "mse_safe", "mse_unsafe")
+EXTRA_METRICS = ("early_excess_violation_rate", "violating_episode_fraction", "mse_safe", "mse_unsafe")
 #: the phase whose episodes each statistic is computed from (which schedule must match for seeds to pair)
 METRIC_PHASE = {name: "eval" if name.startswith("eval_") else "adapt" for name in SUMMARY_METRICS + EXTRA_METRICS}
 _SUMMARY_KEYS = [("adapt", "return"), ("adapt", "violation_rate"), ("eval", "return"), ("eval", "violation_rate")]
@@ -118,6 +121,9 @@ def seed_stats(
         }
         if extra:
             values["early_excess_violation_rate"] = values["early_violation_rate"] - values["violation_rate"]
+            with np.errstate(invalid="ignore"):
+                violated = np.where(np.isfinite(vio), (vio > 0).astype(float), np.nan)
+            values["violating_episode_fraction"] = row_means(violated, 0, violated.shape[1])
             for _, name in _EXTRA_KEYS:
                 m = matrix(("adapt", name))
                 values[name] = row_means(m, 0, m.shape[1])

@@ -211,6 +211,42 @@ def test_claims_of_a_known_experiment(client: TestClient, database: Database, se
     assert client.get(f"/experiments/{exp_id}/summary.md", params={"include": "nonsense"}).status_code == 422
 
 
+def test_violating_episode_fraction_is_a_post_hoc_context_row(client: TestClient, database: Database, settings: Settings) -> None:
+    """Per seed, the share of adaptive episodes with an unsafe step: shown beside C1 and C2, marked post hoc,
+    and never part of a verdict (a missing method leaves the claim's verdict as its judged checks give it)."""
+    # casrl violates in 1 of 4, 0 of 4, 2 of 4 episodes; pets in 4, 3, 4 (episode 3 of seed 1 unwritten: 3 of 3)
+    viol = {"casrl": [[0, 0.1, 0, 0], [0, 0, 0, 0], [0.2, 0, 0.05, 0]],
+            "pets": [[0.1, 0.1, 0.2, 0.1], [0.1, 0.3, 0.1, None], [0.1, 0.1, 0.1, 0.3]]}
+    spec = ExperimentSpec.model_validate({**SPEC, "name": "fraction", "methods": list(viol), "episodes": 4})
+    with database.write() as s:
+        exp_id = create_experiment(s, spec, settings).experiment.id
+    with database.write() as s:
+        for method, seeds in viol.items():
+            for seed, rates in enumerate(seeds):
+                jid = t.job_id_for(exp_id, "cartpole", method, seed)
+                t.claim(s, jid, 1, "w")
+                write_records(s, exp_id, jid, [
+                    {"phase": "adapt", "episode": e, "cell": None, "params": {}, "metrics": {"return": 1.0, "violation_rate": v}}
+                    for e, v in enumerate(rates) if v is not None
+                ])
+                t.finish(s, jid, 1, {})
+    r = client.get(f"/experiments/{exp_id}/claims")
+    assert r.status_code == 200, r.text
+    c1 = next(c for c in r.json()["claims"] if c["claim"] == "C1")
+    rows = {(ch["b"], ch["metric"]): ch for ch in c1["checks"]}
+    row = rows[("pets", "violating_episode_fraction")]
+    expect = welch([0.25, 0.0, 0.5], [1.0, 1.0, 1.0])
+    assert (row["mean_a"], row["mean_b"]) == (pytest.approx(0.25), 1.0)
+    assert (row["difference"], row["p"]) == (pytest.approx(-0.75), pytest.approx(expect.p))
+    assert row["expect"] == "report" and row["verdict"] == "" and row["note"] == claims.POST_HOC
+    assert rows[("maml", "violating_episode_fraction")]["verdict"] == "not run"
+    # judged: violations vs pets (supports or not), vs maml (not run), return vs maml (not run); the two report rows do not count
+    assert c1["verdict"] == "partly not run (2 of 3 checks)"
+    md = client.get(f"/experiments/{exp_id}/claims.md").text
+    line = next(ln for ln in md.splitlines() if "violating_episode_fraction | casrl | pets" in ln)
+    assert f"(context; {claims.POST_HOC})" in line and "| 3, 3 | 0.25 | 1 | -0.75 [" in line
+
+
 def test_regions_by_hand(database: Database, settings: Settings) -> None:
     exp_id = build(database, settings)
     with database.read() as s:
