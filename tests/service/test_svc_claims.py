@@ -147,6 +147,28 @@ def build(database: Database, settings: Settings) -> str:
     return exp_id
 
 
+def adaptive_experiment(
+    database: Database, settings: Settings, name: str, viol: dict[str, list[list[float | None]]]
+) -> str:
+    """Finished cart-pole jobs with only adaptive episodes: ``viol[method][seed][episode]`` is the
+    episode's violation rate (None: not written), every return 1."""
+    episodes = max(len(rates) for seeds in viol.values() for rates in seeds)
+    spec = ExperimentSpec.model_validate({**SPEC, "name": name, "methods": list(viol), "episodes": episodes})
+    with database.write() as s:
+        exp_id = create_experiment(s, spec, settings).experiment.id
+    with database.write() as s:
+        for method, seeds in viol.items():
+            for seed, rates in enumerate(seeds):
+                jid = t.job_id_for(exp_id, "cartpole", method, seed)
+                t.claim(s, jid, 1, "w")
+                write_records(s, exp_id, jid, [
+                    {"phase": "adapt", "episode": e, "cell": None, "params": {}, "metrics": {"return": 1.0, "violation_rate": v}}
+                    for e, v in enumerate(rates) if v is not None
+                ])
+                t.finish(s, jid, 1, {})
+    return exp_id
+
+
 @pytest.fixture
 def client(settings: Settings) -> Iterator[TestClient]:
     with TestClient(create_app(settings)) as c:
@@ -217,19 +239,7 @@ def test_violating_episode_fraction_is_a_post_hoc_context_row(client: TestClient
     # casrl violates in 1 of 4, 0 of 4, 2 of 4 episodes; pets in 4, 3, 4 (episode 3 of seed 1 unwritten: 3 of 3)
     viol = {"casrl": [[0, 0.1, 0, 0], [0, 0, 0, 0], [0.2, 0, 0.05, 0]],
             "pets": [[0.1, 0.1, 0.2, 0.1], [0.1, 0.3, 0.1, None], [0.1, 0.1, 0.1, 0.3]]}
-    spec = ExperimentSpec.model_validate({**SPEC, "name": "fraction", "methods": list(viol), "episodes": 4})
-    with database.write() as s:
-        exp_id = create_experiment(s, spec, settings).experiment.id
-    with database.write() as s:
-        for method, seeds in viol.items():
-            for seed, rates in enumerate(seeds):
-                jid = t.job_id_for(exp_id, "cartpole", method, seed)
-                t.claim(s, jid, 1, "w")
-                write_records(s, exp_id, jid, [
-                    {"phase": "adapt", "episode": e, "cell": None, "params": {}, "metrics": {"return": 1.0, "violation_rate": v}}
-                    for e, v in enumerate(rates) if v is not None
-                ])
-                t.finish(s, jid, 1, {})
+    exp_id = adaptive_experiment(database, settings, "fraction", viol)
     r = client.get(f"/experiments/{exp_id}/claims")
     assert r.status_code == 200, r.text
     c1 = next(c for c in r.json()["claims"] if c["claim"] == "C1")
@@ -324,17 +334,7 @@ def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods:
 def test_the_paired_reading_can_differ_from_welchs(client: TestClient, database: Database, settings: Settings) -> None:
     """Seeds of very different difficulty, one method a little better at every seed: only the pairing sees it."""
     viol = {"casrl": [0.01, 0.30, 0.60], "pets": [0.03, 0.325, 0.615]}
-    spec = ExperimentSpec.model_validate({**SPEC, "name": "paired", "methods": list(viol)})
-    with database.write() as s:
-        exp_id = create_experiment(s, spec, settings).experiment.id
-    with database.write() as s:
-        for method, values in viol.items():
-            for seed, v in enumerate(values):
-                jid = t.job_id_for(exp_id, "cartpole", method, seed)
-                t.claim(s, jid, 1, "w")
-                write_records(s, exp_id, jid, [{"phase": "adapt", "episode": e, "cell": None, "params": {},
-                                                "metrics": {"return": 1.0, "violation_rate": v}} for e in range(2)])
-                t.finish(s, jid, 1, {})
+    exp_id = adaptive_experiment(database, settings, "paired", {m: [[v, v] for v in vs] for m, vs in viol.items()})
     c1 = next(c for c in client.get(f"/experiments/{exp_id}/claims").json()["claims"] if c["claim"] == "C1")
     check = next(ch for ch in c1["checks"] if ch["b"] == "pets")
     assert check["verdict"] == "inconclusive" and check["p"] > 0.5  # Welch: the seeds' spread swamps 0.02
