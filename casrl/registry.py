@@ -17,6 +17,7 @@ METHODS: dict[str, str] = {
     "casrl-no-prioritized": "casrl.methods.casrl:CASRLNoPrioritized",
     "pets": "casrl.methods.pets:PETS",
     "maml": "casrl.methods.maml:MAML",
+    "maml-no-pretrain": "casrl.methods.maml:MAMLNoPretrain",
     "pcpo": "casrl.methods.pcpo:PCPO",
 }
 

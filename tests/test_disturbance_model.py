@@ -11,24 +11,16 @@ import numpy as np
 import torch
 
 from casrl import RunSpec
-from casrl.buffer import Episode
 from casrl.methods.casrl import CASRL
 from casrl.registry import disturbance_space, make_env, make_task
 from casrl.run import resolve_config
+from episode_helpers import random_episode
 
 STEPS = 60
 
 
 def _episode(env, params, seed, rng):
-    obs, _ = env.reset(seed=seed, options={"params": params})
-    o, a, n = [], [], []
-    for _ in range(STEPS):
-        act = rng.uniform(-1, 1, size=1).astype(np.float32)
-        nxt, *_ = env.step(act)
-        o.append(obs), a.append(act), n.append(nxt)
-        obs = nxt
-    t = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32)  # noqa: E731
-    return Episode(t(o), t(a), t(n), torch.zeros(STEPS, dtype=torch.bool))
+    return random_episode(env, params, seed, rng, STEPS)
 
 
 def test_h_plus_g_beats_h_alone_under_a_disturbance():

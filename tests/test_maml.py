@@ -2,13 +2,19 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from casrl import RunSpec, run
 from casrl.checkpoint import MemoryCheckpointStore
+from casrl.methods.base import masked_mse
+from casrl.methods.maml import MAMLNoPretrain
 from casrl.models.meta import MetaDynamics, sample_task_windows
+from casrl.registry import disturbance_space, make_env, make_task
+from casrl.run import resolve_config
 from casrl.sinks import METRIC_NAMES, ListSink
+from episode_helpers import random_episode
 from resume_helpers import assert_same_numbers
 
 TRAIN_TAUS = (-1.0, 1.0)
@@ -108,3 +114,40 @@ def test_resume_from_a_middle_checkpoint_is_bit_identical(full_run):
         sink = ListSink()
         assert run(_spec(), sink, resumed)["resumed_from"] == k
         assert_same_numbers(sink.records, records[k:])
+
+
+# ---- without pre-training (the paper's Fig. 6 baseline for C4) ---------------------------
+def test_without_pretraining_maml_learns_from_the_adaptive_replay_alone():
+    """maml-no-pretrain sees no T_pre data: its meta-training on adaptive episodes alone must learn
+    the dynamics, so on held-out T_adapt episodes the adapted model beats "nothing changes" by far.
+
+    Its normalisers come from the first adaptive episode alone (as casrl-no-pretrain's do), and
+    the inner step amplifies a poor standardisation: with 60-step episodes the adapted error was
+    still 4x that of "nothing changes" after 10 episodes (0.54x after 30); with 100 steps, 0.26x."""
+    steps = 100
+    over = {"env.episode_steps": steps, "method.updates_per_episode": 40}
+    cfg = resolve_config(RunSpec(env="cartpole", method="maml-no-pretrain", preset="smoke", overrides=over))
+    m = MAMLNoPretrain(cfg, make_task("cartpole", steps), torch.device("cpu"), 0)
+    env, space, rng = make_env("cartpole", steps), disturbance_space("cartpole"), np.random.default_rng(0)
+    held_out = [random_episode(env, space.sample(np.random.default_rng(900 + i)), 900 + i, rng, steps) for i in range(3)]
+    assert math.isnan(m.prediction_errors(held_out[0])[0])  # nothing learned yet
+    for i in range(10):
+        m.end_episode(random_episode(env, space.sample(np.random.default_rng(100 + i)), 100 + i, rng, steps), "adapt")
+    learned = float(np.mean([m.prediction_errors(ep)[0] for ep in held_out]))
+    still = float(np.mean([masked_mse(ep.obs, ep.next_obs, ep.unsafe)[0] for ep in held_out]))
+    assert learned < 0.5 * still, (learned, still)
+
+
+def test_without_pretraining_maml_runs_no_pretrain_phase_and_resumes_exactly():
+    spec = RunSpec(env="cartpole", method="maml-no-pretrain", seed=1, preset="smoke", overrides=TINY)
+    sink, store = ListSink(), MemoryCheckpointStore()
+    run(spec, sink, store)
+    assert [r["phase"] for r in sink.records] == ["adapt"] * 2 + ["eval"] * 4
+    first, second = (r["metrics"] for r in sink.records[:2])
+    assert math.isnan(first["mse_safe"]) and math.isfinite(first["maml_meta_loss"])  # judged before it learned
+    assert math.isfinite(second["mse_safe"])
+    resumed = MemoryCheckpointStore()
+    resumed.blobs = {1: store.blobs[1]}
+    again = ListSink()
+    assert run(spec, again, resumed)["resumed_from"] == 1
+    assert_same_numbers(again.records, sink.records[1:])

@@ -199,3 +199,18 @@ class MAML(ContextRecorder, Method):
         delta = self.model.out_norm.denormalize(self.model.apply_many(batched, xn[:, None])[:, 0])
         pred = episode.obs + delta.cpu()
         return masked_mse(pred, episode.next_obs, episode.unsafe)
+
+
+class MAMLNoPretrain(MAML):
+    """Ablation (paper Fig. 6, "CASRL and MAML with and without the pre-training phase").
+
+    The meta-parameters start from their random initialisation and are meta-trained only on
+    the replay of adaptive episodes.  The normalisers are fitted once, on the first adaptive
+    episode, as casrl-no-pretrain's are, so the two ablations lose the same thing.  Until that
+    first episode ends the planner plans on the untrained network.
+    The paper's "pre-training matters, especially for CASRL" compares CASRL's gain from
+    pre-training with this method's (``service.results.claims``, C4).
+    """
+
+    name = "maml-no-pretrain"
+    pretrains = False

@@ -60,14 +60,24 @@ class Side:
     Regions: ``corners`` (every varied parameter at an end of its range), ``centre``
     (every varied parameter at its middle grid value(s)), ``high:NAME`` / ``low:NAME``
     (parameter NAME at its highest / lowest grid value).
+
+    With ``minus``, a seed's value is the method's minus that method's at the same seed
+    (seeds where both have one): what an ablation costs, so that "matters most for CASRL"
+    compares CASRL's cost with a baseline's seed by seed.
     """
 
     method: str
     region: str | None = None
+    minus: str | None = None
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return (self.method,) if self.minus is None else (self.method, self.minus)
 
     @property
     def label(self) -> str:
-        return self.method + (f" @ {self.region}" if self.region else "")
+        base = self.method if self.minus is None else f"({self.method} − {self.minus})"
+        return base + (f" @ {self.region}" if self.region else "")
 
 
 @dataclass(frozen=True)
@@ -134,6 +144,9 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
         (
             Check("final_return", _C, _NPT, "greater"),
             Check("violation_rate", _C, _NPT, "less"),
+            # "especially for CASRL": pre-training's gain, seed by seed, against MAML's
+            Check("final_return", Side("casrl", minus="casrl-no-pretrain"), Side("maml", minus="maml-no-pretrain"), "greater"),
+            Check("violation_rate", Side("casrl", minus="casrl-no-pretrain"), Side("maml", minus="maml-no-pretrain"), "less"),
             Check("final_return", _NPT, Side("maml"), "report"),
         ),
     ),
@@ -301,14 +314,22 @@ def _run_check(
         "margin": check.margin,
         **({"note": check.note} if check.note else {}),
     }
-    missing = [s.method for s in (check.a, check.b) if (env, s.method) not in by_key]
+    methods = [*check.a.methods, *check.b.methods]
+    missing = [m for m in methods if (env, m) not in by_key]
     if missing:
         return {**head, "verdict": "not run", "note": f"no jobs of {', '.join(sorted(set(missing)))} on {env}"}
 
+    def method_values(method: str, region: str | None) -> dict[int, float | None]:
+        if region is None:
+            return by_key[(env, method)].by_seed(check.metric)
+        return region_values(session, cache, experiment_id, env, method, check.metric, region, include)
+
     def values(side: Side) -> dict[int, float | None]:
-        if side.region is None:
-            return by_key[(env, side.method)].by_seed(check.metric)
-        return region_values(session, cache, experiment_id, env, side.method, check.metric, side.region, include)
+        v = method_values(side.method, side.region)
+        if side.minus is None:
+            return v
+        w = method_values(side.minus, side.region)
+        return {s: x - w[s] for s, x in v.items() if x is not None and w.get(s) is not None}
 
     try:
         va, vb = values(check.a), values(check.b)
@@ -316,11 +337,22 @@ def _run_check(
         return {**head, "verdict": "not run", "note": str(exc)}
     test = welch(list(va.values()), list(vb.values())).as_dict()
     phase = "eval" if check.a.region or check.b.region else METRIC_PHASE[check.metric]
-    seeds = by_key[(env, check.a.method)].paired_seeds(by_key[(env, check.b.method)], phase)
+    seeds = _paired_seeds([by_key[(env, m)] for m in methods], phase)
     by_seed = paired({s: va.get(s) for s in seeds}, {s: vb.get(s) for s in seeds}).as_dict() if seeds is not None else None
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
             "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None,
             **({"note": check.note} if check.note else {})}  # after the test's own (empty) note
+
+
+def _paired_seeds(sides: list[SeedStats], phase: str) -> set[int] | None:
+    """The seeds every one of ``sides`` finished on one schedule (None where schedules differ)."""
+    seeds: set[int] | None = None
+    for other in sides[1:]:
+        pair = sides[0].paired_seeds(other, phase)
+        if pair is None:
+            return None
+        seeds = pair if seeds is None else seeds & pair
+    return seeds
 
 
 # ----------------------------------------------------------------------------- markdown

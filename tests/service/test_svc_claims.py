@@ -257,6 +257,35 @@ def test_violating_episode_fraction_is_a_post_hoc_context_row(client: TestClient
     assert f"(context; {claims.POST_HOC})" in line and "| 3, 3 | 0.25 | 1 | -0.75 [" in line
 
 
+def test_pretraining_matters_most_for_casrl_compares_the_two_gains_seed_by_seed(
+    client: TestClient, database: Database, settings: Settings
+) -> None:
+    """C4's "especially for CASRL": per seed, CASRL's violation rate minus casrl-no-pretrain's, against
+    MAML's minus maml-no-pretrain's (Welch over those differences, and paired by seed)."""
+    rates = {"casrl": [0.01, 0.02, 0.03], "casrl-no-pretrain": [0.20, 0.15, 0.25],
+             "maml": [0.05, 0.04, 0.06], "maml-no-pretrain": [0.10, 0.12, 0.08]}
+    exp_id = adaptive_experiment(database, settings, "pretrain", {m: [[v, v] for v in vs] for m, vs in rates.items()})
+    c4 = next(c for c in client.get(f"/experiments/{exp_id}/claims").json()["claims"] if c["claim"] == "C4")
+    row = next(ch for ch in c4["checks"] if ch["metric"] == "violation_rate" and ch["b"] == "(maml − maml-no-pretrain)")
+    gain_casrl = [a - b for a, b in zip(rates["casrl"], rates["casrl-no-pretrain"])]  # -0.19, -0.13, -0.22
+    gain_maml = [a - b for a, b in zip(rates["maml"], rates["maml-no-pretrain"])]  # -0.05, -0.08, -0.02
+    expect, by_seed = welch(gain_casrl, gain_maml), paired(dict(enumerate(gain_casrl)), dict(enumerate(gain_maml)))
+    assert row["a"] == "(casrl − casrl-no-pretrain)" and row["expect"] == "less"
+    assert (row["mean_a"], row["mean_b"]) == (pytest.approx(-0.18), pytest.approx(-0.05))
+    assert (row["p"], row["ci_high"]) == (pytest.approx(expect.p), pytest.approx(expect.ci_high))
+    assert row["paired"]["n"] == 3 and row["paired"]["p"] == pytest.approx(by_seed.p)
+    assert row["verdict"] == "supports"
+    # every return is 1: no gain on either side, so the return check cannot support the claim
+    ret = next(ch for ch in c4["checks"] if ch["metric"] == "final_return" and ch["b"] == "(maml − maml-no-pretrain)")
+    assert (ret["mean_a"], ret["mean_b"], ret["verdict"]) == (0.0, 0.0, "inconclusive")
+    assert c4["verdict"] == "inconclusive at this n"
+    # without maml-no-pretrain the comparison is not run, and says which method it needs
+    exp2 = adaptive_experiment(database, settings, "no-baseline", {m: [[v, v] for v in rates[m]] for m in ("casrl", "casrl-no-pretrain", "maml")})
+    c4 = next(c for c in client.get(f"/experiments/{exp2}/claims").json()["claims"] if c["claim"] == "C4")
+    assert [ch["verdict"] for ch in c4["checks"] if ch["b"] == "(maml − maml-no-pretrain)"] == ["not run"] * 2
+    assert "maml-no-pretrain" in c4["checks"][2]["note"] and c4["verdict"] == "partly not run (2 of 4 checks)"
+
+
 def test_regions_by_hand(database: Database, settings: Settings) -> None:
     exp_id = build(database, settings)
     with database.read() as s:
@@ -301,7 +330,7 @@ def test_methods_on_different_schedules_are_not_paired(client: TestClient, datab
 
 # ----------------------------------------------------------------------------- the study's specs
 @pytest.mark.parametrize(("path", "seeds", "methods"), [
-    ("examples/paper-cartpole.yaml", 5, {"casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo"}),
+    ("examples/paper-cartpole.yaml", 5, {"casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "maml-no-pretrain", "pcpo"}),
     ("examples/paper-feeding.yaml", 3, {"casrl", "casrl-no-prior", "pets"}),
 ])
 def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods: set[str]) -> None:

@@ -5,7 +5,8 @@
 
 const METRICS = ["return", "violation_rate", "violation_count", "mse_safe", "mse_unsafe", "planning_ms"];
 const PHASES = ["adapt", "eval", "pretrain"];
-const ORDER = ["casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo"];
+// the figures' order and palette (service/results/figures.py), so a method has one colour everywhere
+const ORDER = ["casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo", "maml-no-pretrain"];
 const PALETTE = ["#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f"];
 const REFRESH_MS = 1500;
 const LIST_POLL_MS = 4000;
