@@ -69,6 +69,11 @@ class ANPConfig(_Strict):
         False, description="the T_pre episodes join g's replay at the start of adaptation (the paper's R starts empty)"
     )
     sample_noise: bool = Field(True, description="sample g's aleatoric noise in rollouts (else use its mean)")
+    input_clip: float | None = Field(
+        None, gt=0, description="clip g's standardised inputs to +-this (None = off); feeding sets 5: h's normaliser is "
+        "fitted on T_pre, where the patient's head does not move, so adaptive head poses reach hundreds of sigmas "
+        "and g extrapolates (docs/feeding.md)"
+    )
     pretrain_updates: int = Field(200, ge=0, description="updates on T_pre data so g starts near zero residual")
 
 
@@ -165,8 +170,8 @@ STUDY_DEVIATIONS: dict[str, Any] = {
 ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cartpole": {"paper": {"anp": {"lr": 2e-4}}},
     "feeding": {
-        "smoke": {"env": {"episode_steps": 10}, "eval": {"grid_size": 2, "grid_axes": ["a_f", "a_theta"]}},
-        "paper": {"anp": {"lr": 1e-4}, "eval": {"grid_size": 5, "grid_axes": ["a_f", "a_theta"]}},
+        "smoke": {"env": {"episode_steps": 10}, "anp": {"input_clip": 5.0}, "eval": {"grid_size": 2, "grid_axes": ["a_f", "a_theta"]}},
+        "paper": {"anp": {"lr": 1e-4, "input_clip": 5.0}, "eval": {"grid_size": 5, "grid_axes": ["a_f", "a_theta"]}},
     },
 }
 

@@ -204,10 +204,10 @@ def test_joint_rollout_equals_plain_rollout(with_prior, shuffle):
         torch.testing.assert_close(x, y)
 
 
-def _casrl(dtype: str) -> CASRL:
+def _casrl(dtype: str, input_clip: float | None = None) -> CASRL:
     """A small CASRL with non-trivial normalisers and every model 'trained'."""
     over = {"cem.population": 40, "cem.elites": 5, "cem.iterations": 2, "planner.horizon": 4,
-            "planner.particles": 4, "planner.dtype": dtype, "ensemble.members": 2}
+            "planner.particles": 4, "planner.dtype": dtype, "ensemble.members": 2, "anp.input_clip": input_clip}
     cfg = resolve_config(RunSpec(env="cartpole", method="casrl", preset="smoke", overrides=over))
     m = CASRL(cfg, make_task("cartpole"), torch.device("cpu"), 0)
     m.h_trained = m.g_ready = True
@@ -241,7 +241,8 @@ def _reference_learned_step(m: CASRL, ctx):
             mean, logvar = m.h.forward_normalized(xn)
             eps = torch.randn(mean.shape, generator=m.dev_gen)
             nxt = both + m.h.out_norm.denormalize(mean + torch.exp(0.5 * logvar) * eps)
-            g_mean, g_sigma = m.g.decode(ctx, xn[:, :M].reshape(1, E * M, -1), z)
+            xg = xn if m.cfg.anp.input_clip is None else xn.clamp(-m.cfg.anp.input_clip, m.cfg.anp.input_clip)
+            g_mean, g_sigma = m.g.decode(ctx, xg[:, :M].reshape(1, E * M, -1), z)
         resid = g_mean.float() + g_sigma.float() * torch.randn(g_mean.shape, generator=m.dev_gen)
         return nxt[:, :M] + resid.reshape(E, M, -1) * std, nxt[:, M:]
 
@@ -249,9 +250,10 @@ def _reference_learned_step(m: CASRL, ctx):
 
 
 # float32: the attention is regrouped (keys x rows layout) and the weights are laid out for MKL, so last-bit differences only
-@pytest.mark.parametrize("dtype,tol", [("float32", 1e-6), ("bfloat16", 0.05)])
-def test_learned_step_matches_reference_step(dtype, tol):
-    m = _casrl(dtype)
+@pytest.mark.parametrize("dtype,tol,clip", [("float32", 1e-6, None), ("bfloat16", 0.05, None), ("float32", 1e-6, 0.5)])
+def test_learned_step_matches_reference_step(dtype, tol, clip):
+    """With ``anp.input_clip`` g (not h) sees inputs clipped to +-clip sigmas, in the planner as in g's data."""
+    m = _casrl(dtype, clip)
     if dtype == "bfloat16":
         m.planner.compute_dtype = BF16  # the small batch would resolve to float32 under "auto" anyway
     layout = m.planner.layout
@@ -269,6 +271,15 @@ def test_learned_step_matches_reference_step(dtype, tol):
     (fast_l, fast_p), (ref_l, ref_p) = outs
     torch.testing.assert_close(fast_l, ref_l, atol=tol, rtol=tol)
     torch.testing.assert_close(fast_p, ref_p, atol=tol, rtol=tol)
+    if clip is not None:
+        x, _ = m.g_xy(*m.recent_context(m.cfg.planner.context_size))
+        raw = m.h.in_norm.normalize(m.model_input(*m.recent_context(m.cfg.planner.context_size)[:2]))
+        assert float(x.abs().max()) <= clip < float(raw.abs().max())  # the context g conditions on is clipped too
+        m.cfg.anp.input_clip = None
+        m.dev_gen.manual_seed(11)
+        with torch.no_grad():
+            unclipped, _ = m.learned_step(ctx)(learned, prior, act)
+        assert not torch.allclose(unclipped, fast_l, atol=1e-3)  # the clip changed what g predicted
 
 
 def test_h_step_float32_matches_and_plan_is_unchanged():

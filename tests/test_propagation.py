@@ -72,8 +72,10 @@ def test_prior_rows_deduplicate_for_casrl_while_latent_rows_do_not():
 
 
 @pytest.mark.parametrize("mode", ["sampled", "member_mean"])
-def test_first_step_once_matches_every_row(mode):
-    over = {"planner.learned_propagation": mode, "planner.prior_propagation": mode}
+@pytest.mark.parametrize("clip", [None, 0.5])
+def test_first_step_once_matches_every_row(mode, clip):
+    """The first-step shortcut feeds g what every later step does (clipped too, with ``anp.input_clip``)."""
+    over = {"planner.learned_propagation": mode, "planner.prior_propagation": mode, "anp.input_clip": clip}
     scores = []
     for once in (True, False):
         m = _method(CASRL, **over, **{"planner.first_step_once": once})

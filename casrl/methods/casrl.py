@@ -53,9 +53,20 @@ class CASRL(ModelBasedMethod):
         Sharing h's normalisers means the planner feeds g the very tensor it already
         built for h, and g's sigma floor means "10% of a typical state change".
         """
-        x = self.h.in_norm.normalize(self.model_input(obs, act).to(self.device))
+        x = self.g_input(self.h.in_norm.normalize(self.model_input(obs, act).to(self.device)))
         resid = next_obs.to(self.device) - self.h_mean_next(obs, act)
         return x.cpu(), (resid / self.h.out_norm.std).cpu()
+
+    def g_input(self, xn: torch.Tensor) -> torch.Tensor:
+        """h's standardised inputs as g sees them: clipped to ``anp.input_clip`` sigmas when set.
+
+        h's normaliser comes from T_pre; where T_adapt moves a state T_pre holds still (the
+        feeding patient's head), those inputs reach hundreds of sigmas and g, a ReLU network,
+        extrapolates linearly.  Every path into g (its training data, the context, the
+        metric and both planner steps) goes through here, so they all see the same tensor.
+        """
+        c = self.cfg.anp.input_clip
+        return xn if c is None else xn.clamp(-c, c)
 
     def _cache_xy(self, episode: Episode) -> Episode:
         x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
@@ -148,7 +159,7 @@ class CASRL(ModelBasedMethod):
             nxt, xn = self.ensemble_step(both, act, view, m)
             if nxt is both:  # untrained h returns its input: do not write into the caller's state
                 nxt = both.clone()
-            resid, sigma = decode_rows(xn[:, :m].reshape(E * m, -1), m)
+            resid, sigma = decode_rows(self.g_input(xn[:, :m].reshape(E * m, -1)), m)
             return add_residual(nxt, resid, sigma, m)
 
         def first(obs0: torch.Tensor, act0: torch.Tensor, lay, with_prior: bool) -> torch.Tensor:
@@ -157,6 +168,7 @@ class CASRL(ModelBasedMethod):
             x0 = self.first_inputs(obs0, act0)  # (pop, in)
             nxt = self.first_ensemble_step(obs0, x0, lay, with_prior, view)
             m = lay.rows
+            x0 = self.g_input(x0)  # after h's step, which takes the unclipped inputs
             xd = x0.to(decode.dtype)
             fan = lambda t: t[None, :, None].expand(E, lay.pop, per, t.shape[-1]).reshape(E * m, -1)  # noqa: E731
             if decode.generic:
