@@ -9,17 +9,34 @@ method preset < user overrides.
 from __future__ import annotations
 
 import copy
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
 
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import PlannerConfig
 
 
 class _Strict(BaseModel):
+    """A config section: unknown keys are an error.
+
+    ``added_later`` names fields added after jobs were run without them, whose default
+    reproduces what those jobs computed.  At their default they are left out of the dump,
+    so a configuration that does not use them keeps the very JSON, hence the checkpoint
+    fingerprint and the service's run key, that it had before the field existed.
+    """
+
     model_config = ConfigDict(extra="forbid")
+    added_later: ClassVar[frozenset[str]] = frozenset()
+
+    @model_serializer(mode="wrap")
+    def _omit_added_later_at_default(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        for name in self.added_later:
+            if name in data and getattr(self, name) == type(self).model_fields[name].default:
+                del data[name]
+        return data
 
 
 class EnvConfig(_Strict):
@@ -43,6 +60,8 @@ class EnsembleConfig(_Strict):
 
 
 class ANPConfig(_Strict):
+    added_later = frozenset({"input_clip"})
+
     @model_validator(mode="after")
     def _heads_divide(self) -> ANPConfig:
         if self.det_dim % self.heads or self.latent_dim % self.heads:

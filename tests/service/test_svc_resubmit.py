@@ -149,3 +149,38 @@ def _cancel_and_resume(client: TestClient, settings: Settings, db: Database, spe
     finished = job(j0)
     assert (finished.attempt, metric_count(db, j0)) == (1, rows_j0)  # never re-run
     assert not any(i.startswith(j0) for i in queued_ids(settings) if not i.endswith("-a1"))
+
+
+# ----------------------------------------------------------------------------- the committed study
+def test_the_committed_cartpole_study_still_resolves_to_its_run_keys() -> None:
+    """Submitting examples/paper-cartpole.yaml again must keep the committed study's finished jobs.
+
+    A library change that alters any of their resolved configurations (a new config field
+    in the dump, a preset tweak) changes their run keys, and the next submission would
+    re-run the whole study.  A new field whose default keeps the old behaviour belongs in
+    its section's ``added_later``; a deliberate change must say so in docs/results.md and
+    re-run the study."""
+    from service.experiments.spec import load_spec_file
+    from svc_helpers import ROOT
+
+    keys = {(p.method, p.seed): run_key(p) for p in load_spec_file(ROOT / "examples/paper-cartpole.yaml").expand()}
+    jobs = json.loads((ROOT / "docs/data/study/cartpole/jobs.json").read_text())
+    jobs = jobs["jobs"] if isinstance(jobs, dict) else jobs
+    finished = [j for j in jobs if j["status"] == "finished"]
+    assert len(finished) >= 35
+    changed = sorted(f"{j['method']}/{j['seed']}" for j in finished if keys.get((j["method"], j["seed"])) != j["run_key"])
+    assert not changed, f"these finished study jobs would run again: {changed}"
+
+
+def test_a_field_added_later_stays_out_of_the_dump_at_its_default() -> None:
+    from casrl import RunSpec, resolve_config
+
+    cartpole = resolve_config(RunSpec(env="cartpole", method="casrl")).model_dump()
+    assert "input_clip" not in cartpole["anp"]  # the default (off): the config's JSON is what it was before
+    clipped = resolve_config(RunSpec(env="cartpole", method="casrl", overrides={"anp.input_clip": 3.0}))
+    assert clipped.model_dump()["anp"]["input_clip"] == 3.0 and clipped.anp.input_clip == 3.0
+    feeding = resolve_config(RunSpec(env="feeding", method="casrl", preset="study")).model_dump()
+    assert feeding["anp"]["input_clip"] == 5.0
+    from casrl.config import Config
+
+    assert Config.model_validate(cartpole).anp.input_clip is None  # a dump without it loads back to the default
