@@ -1,14 +1,5 @@
+name: paper-cartpole
 env: cartpole
-episodes: null
-grid:
-  axes: null
-  episodes_per_cell: 1
-  mode: grid
-  sample_episodes: null
-  size:
-    c_m: 3
-    l: 3
-    p_m: 3
 methods:
 - name: casrl
   overrides: {}
@@ -22,17 +13,28 @@ methods:
   overrides: {}
 - name: maml
   overrides: {}
+- name: maml-no-pretrain
+  overrides: {}
 - name: pcpo
   overrides:
     adapt_episodes: 200
-name: paper-cartpole
+seeds: 5
+episodes: null
+preset: study
 overrides:
   adapt_episodes: 20
-preset: study
-priority: normal
+grid:
+  mode: grid
+  size:
+    l: 3
+    p_m: 3
+    c_m: 3
+  axes: null
+  episodes_per_cell: 1
+  sample_episodes: null
 resources:
   device: cpu
-  queue: null
   threads: 1
+  queue: null
   timeout_s: null
-seeds: 5
+priority: normal
