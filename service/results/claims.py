@@ -1,8 +1,11 @@
 """The paper's claims as measurable checks, judged by t-tests on per-seed values.
 
 A claim is a list of checks.  A check compares one per-seed statistic of two sides
-(a method, optionally restricted to a region of the evaluation grid) and says which
-way the paper expects the difference ``a - b`` to go.
+(a method, optionally restricted to a region of the evaluation grid, or the per-seed
+difference of two methods: ``Side.minus``) and says which way the paper expects the
+difference ``a - b`` to go.  C4's two ``minus`` checks ("especially for CASRL") were
+written in session 9, after casrl and casrl-no-pretrain had run but before
+maml-no-pretrain had; they put a sentence of the paper into numbers.
 
 **Which test.**  The verdict comes from **Welch's** two-sample t-test on the per-seed
 values, the test the study fixed before its data.  A run's episodes are decided by its
@@ -164,7 +167,7 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
 TEST_TEXT = (
     "Welch's two-sample t-test on per-seed values; 95% Welch interval of mean(a) - mean(b). "
     "Beside it, where both sides ran the same episode schedule (a seed draws the same disturbances for every method): "
-    "the paired t-test on the per-seed differences over the seeds both have, with its own verdict"
+    "the paired t-test on the per-seed differences over the seeds every method of the check finished, with its own verdict"
 )
 
 
@@ -312,7 +315,7 @@ def _run_check(
         "b": check.b.label,
         "expect": check.expect,
         "margin": check.margin,
-        **({"note": check.note} if check.note else {}),
+        **({"context": check.note} if check.note else {}),  # not "note": Welch's and "not run" use that key
     }
     methods = [*check.a.methods, *check.b.methods]
     missing = [m for m in methods if (env, m) not in by_key]
@@ -340,8 +343,7 @@ def _run_check(
     seeds = _paired_seeds([by_key[(env, m)] for m in methods], phase)
     by_seed = paired({s: va.get(s) for s in seeds}, {s: vb.get(s) for s in seeds}).as_dict() if seeds is not None else None
     return {**head, **test, "verdict": check_verdict(check.expect, test, check.margin), "paired": by_seed,
-            "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None,
-            **({"note": check.note} if check.note else {})}  # after the test's own (empty) note
+            "paired_verdict": check_verdict(check.expect, by_seed, check.margin) if by_seed is not None else None}
 
 
 def _paired_seeds(sides: list[SeedStats], phase: str) -> set[int] | None:
@@ -392,8 +394,8 @@ def to_markdown(result: dict[str, Any]) -> str:
         for i, r in enumerate(c["checks"]):
             head = [c["env"], c["claim"], f"**{c['verdict']}**"] if i == 0 else ["", "", ""]
             expected = _EXPECT_TEXT[r["expect"]].format(m=r["margin"])
-            if r["expect"] == "report" and r.get("note") and r["verdict"] != "not run":
-                expected = f"(context; {r['note']})"
+            if r["expect"] == "report" and r.get("context"):
+                expected = f"(context; {r['context']})"
             if r["verdict"] == "not run":
                 numbers = ["–", "–", "–", "–", "–", f"not run: {r.get('note', '')}", "–", "–", "–"]
             else:

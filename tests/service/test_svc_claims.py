@@ -248,7 +248,7 @@ def test_violating_episode_fraction_is_a_post_hoc_context_row(client: TestClient
     expect = welch([0.25, 0.0, 0.5], [1.0, 1.0, 1.0])
     assert (row["mean_a"], row["mean_b"]) == (pytest.approx(0.25), 1.0)
     assert (row["difference"], row["p"]) == (pytest.approx(-0.75), pytest.approx(expect.p))
-    assert row["expect"] == "report" and row["verdict"] == "" and row["note"] == claims.POST_HOC
+    assert row["expect"] == "report" and row["verdict"] == "" and row["context"] == claims.POST_HOC
     assert rows[("maml", "violating_episode_fraction")]["verdict"] == "not run"
     # judged: violations vs pets (supports or not), vs maml (not run), return vs maml (not run); the two report rows do not count
     assert c1["verdict"] == "partly not run (2 of 3 checks)"
@@ -279,6 +279,9 @@ def test_pretraining_matters_most_for_casrl_compares_the_two_gains_seed_by_seed(
     ret = next(ch for ch in c4["checks"] if ch["metric"] == "final_return" and ch["b"] == "(maml − maml-no-pretrain)")
     assert (ret["mean_a"], ret["mean_b"], ret["verdict"]) == (0.0, 0.0, "inconclusive")
     assert c4["verdict"] == "inconclusive at this n"
+    context = next(ch for ch in c4["checks"] if ch["expect"] == "report")
+    assert "context" not in context and context["note"]  # a plain context row keeps Welch's own note (constant returns)
+    assert "| final_return | casrl-no-pretrain | maml | (context) |" in client.get(f"/experiments/{exp_id}/claims.md").text
     # without maml-no-pretrain the comparison is not run, and says which method it needs
     exp2 = adaptive_experiment(database, settings, "no-baseline", {m: [[v, v] for v in rates[m]] for m in ("casrl", "casrl-no-pretrain", "maml")})
     c4 = next(c for c in client.get(f"/experiments/{exp2}/claims").json()["claims"] if c["claim"] == "C4")
