@@ -25,7 +25,7 @@ Each check gets a verdict from its 95 % interval (equivalently, the test's p aga
   ``± margin · |mean(b)|``, *contradicts* when it lies wholly outside, else inconclusive;
 * ``not_much_less`` (the paper's "at small cost"): *supports* when the interval's lower
   end is above ``-margin · |mean(b)|``, *contradicts* when its upper end is below it;
-* ``report``: shown for context, no verdict. A check's ``note`` says why it is there; the
+* ``report``: shown for context, no verdict. A check's ``context`` says why it is there; the
   post-hoc checks (``POST_HOC``) are statistics chosen after a study's data were seen, so
   they are hypotheses for the next study and never enter a verdict.
 
@@ -91,7 +91,7 @@ class Check:
     expect: Expect
     margin: float = 0.0  # for similar / not_much_less, relative to |mean(b)|
     envs: tuple[str, ...] | None = None  # only on these environments
-    note: str = ""  # why the check is there, shown with it (e.g. POST_HOC)
+    context: str = ""  # why a report check is there, shown with it (e.g. POST_HOC)
 
     def applies(self, env: str) -> bool:
         return self.envs is None or env in self.envs
@@ -118,8 +118,8 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
             Check("violation_rate", _C, Side("pets"), "less"),
             Check("violation_rate", _C, Side("maml"), "less"),
             Check("final_return", _C, Side("maml"), "greater"),
-            Check("violating_episode_fraction", _C, Side("pets"), "report", note=POST_HOC),
-            Check("violating_episode_fraction", _C, Side("maml"), "report", note=POST_HOC),
+            Check("violating_episode_fraction", _C, Side("pets"), "report", context=POST_HOC),
+            Check("violating_episode_fraction", _C, Side("maml"), "report", context=POST_HOC),
         ),
     ),
     Claim(
@@ -130,7 +130,7 @@ PAPER_CLAIMS: tuple[Claim, ...] = (
             # the cut is largest early: (early - overall) violation rate is lower with the prior
             Check("early_excess_violation_rate", _C, _NP, "less"),
             Check("final_return", _C, _NP, "not_much_less", margin=0.1),
-            Check("violating_episode_fraction", _C, _NP, "report", note=POST_HOC),
+            Check("violating_episode_fraction", _C, _NP, "report", context=POST_HOC),
         ),
     ),
     Claim(
@@ -315,7 +315,7 @@ def _run_check(
         "b": check.b.label,
         "expect": check.expect,
         "margin": check.margin,
-        **({"context": check.note} if check.note else {}),  # not "note": Welch's and "not run" use that key
+        **({"context": check.context} if check.context else {}),  # not "note": Welch's and "not run" use that key
     }
     methods = [*check.a.methods, *check.b.methods]
     missing = [m for m in methods if (env, m) not in by_key]

@@ -121,8 +121,7 @@ def seed_stats(
         }
         if extra:
             values["early_excess_violation_rate"] = values["early_violation_rate"] - values["violation_rate"]
-            with np.errstate(invalid="ignore"):
-                violated = np.where(np.isfinite(vio), (vio > 0).astype(float), np.nan)
+            violated = np.where(np.isfinite(vio), (vio > 0).astype(float), np.nan)  # NaN > 0 is False, silently
             values["violating_episode_fraction"] = row_means(violated, 0, violated.shape[1])
             for _, name in _EXTRA_KEYS:
                 m = matrix(("adapt", name))
