@@ -192,7 +192,8 @@ def export_experiment(
             "created_at": _iso(exp.created_at),
         }
     files: dict[str, dict[str, Any]] = {}
-    files["spec.yaml"] = {"sha256": _atomic_write(out / "spec.yaml", yaml.safe_dump(experiment["spec"], sort_keys=False).encode())}
+    spec_text = yaml.safe_dump(_in_field_order(experiment["spec"]), sort_keys=False)
+    files["spec.yaml"] = {"sha256": _atomic_write(out / "spec.yaml", spec_text.encode())}
     files["jobs.json"] = {"sha256": _atomic_write(out / "jobs.json", (json.dumps(entries, indent=1, sort_keys=True) + "\n").encode())}
     # metrics after the job states: a job's rows are at least what its state says
     sha, rows = _stream_to(out / "metrics.csv", exports.csv_stream(db, experiment_id))
@@ -236,6 +237,20 @@ def export_experiment(
     }
     _atomic_write(out / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
     return manifest
+
+
+def _in_field_order(spec: dict[str, Any]) -> dict[str, Any]:
+    """The spec with its keys in the spec model's order, so ``spec.yaml`` reads like a spec a person
+    writes and comes out the same whichever store it passed through (PostgreSQL's JSONB and the
+    manifest's sorted keys both lose the submitted order).  A spec the model would change (one
+    stored by another version) is written as stored: the file must hash to the stored spec."""
+    from service.experiments.spec import ExperimentSpec
+
+    try:
+        ordered = ExperimentSpec.model_validate(spec).model_dump(mode="json")
+    except ValueError:
+        return spec
+    return ordered if ordered == spec else spec
 
 
 # ----------------------------------------------------------------------------- reading an export

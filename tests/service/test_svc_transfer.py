@@ -93,6 +93,10 @@ def test_round_trip_keeps_every_row_and_every_number(database: Database, setting
     assert metric_rows(target, exp_id) == metric_rows(database, exp_id)  # every row, NULLs included
     assert episode_rows(target, exp_id) == episode_rows(database, exp_id)
     assert csv_bytes(target, exp_id) == csv_bytes(database, exp_id)
+    # the spec file is the same after a pass through another store (JSONB and the manifest reorder keys)
+    export_experiment(target, exp_id, tmp_path / "again")
+    assert (tmp_path / "again" / "spec.yaml").read_text() == (out / "spec.yaml").read_text()
+    assert (out / "spec.yaml").read_text().startswith("name: ")  # the spec model's field order
     with database.read() as s, target.read() as t:
         before = {j.id: j for j in s.scalars(select(Job).where(Job.experiment_id == exp_id))}
         after = {j.id: j for j in t.scalars(select(Job).where(Job.experiment_id == exp_id))}
