@@ -23,7 +23,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from service.api.context import ServiceContext
-from service.api.routes import dashboard, events, experiments, health, jobs, results
+from service.api.routes import catalog, dashboard, events, experiments, health, jobs, results
 from service.api.routes.experiments import SpecRejected
 from service.api.schemas import ErrorOut
 from service.core.db import migrate
@@ -135,6 +135,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
     app.include_router(experiments.router)
     app.include_router(jobs.router)
     app.include_router(health.router)
+    app.include_router(catalog.router)
     app.include_router(results.router)
     app.include_router(events.router)
     app.include_router(dashboard.router)

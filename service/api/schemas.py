@@ -180,6 +180,17 @@ class PromoteOut(BaseModel):
     queue: str = Field(..., description="the physical queue the job waits in, e.g. cpu or cpu-high")
 
 
+class MethodOut(BaseModel):
+    name: str
+    color: str = Field(..., description="the method's colour in every figure and in the dashboard (#rrggbb)")
+
+
+class CatalogOut(BaseModel):
+    methods: list[MethodOut] = Field(..., description="every method a spec may name, in the figures' order")
+    envs: list[str] = Field(..., description="every environment a spec may name")
+    phases: list[str] = Field(..., description="the phases a metric row may belong to")
+
+
 class Check(BaseModel):
     ok: bool
     error: str | None = None

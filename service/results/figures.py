@@ -19,10 +19,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from service.results.palette import color
+
 FORMATS = {"png": "image/png", "svg": "image/svg+xml"}
-# appended methods go last, so the earlier methods keep their colours in committed figures
-_ORDER = ("casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo", "maml-no-pretrain")
-_PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f")
 LABELS = {
     "return": "episode return",
     "violation_rate": "violation rate",
@@ -42,12 +41,6 @@ _STYLE = {
     "grid.alpha": 0.3,
     "svg.fonttype": "none",  # text stays text in SVG
 }
-
-
-def color(method: str) -> str:
-    """A method keeps its colour across every figure (CASRL red, as in the paper)."""
-    i = _ORDER.index(method) if method in _ORDER else len(_ORDER) + sum(map(ord, method))
-    return _PALETTE[i % len(_PALETTE)]
 
 
 def label(metric: str) -> str:

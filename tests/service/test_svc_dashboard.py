@@ -23,10 +23,12 @@ import pytest
 import redis
 import uvicorn
 
+from casrl.registry import available_envs, available_methods
 from service.api.app import create_app
 from service.core.settings import Settings
 from service.core import db as dbmod
 from service.core.db import migrate
+from service.results.palette import color
 from svc_helpers import ROOT, TINY, make_settings, require_or_skip, settings_env, start_worker, stop_process, wait_until, free_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -146,6 +148,7 @@ def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp
                 """const c = document.getElementById('curves-plot'), h = document.getElementById('heatmap-plot');
                    if (!c || !c.data || !h || !h.data) return null;
                    return {curves: c.data.filter(t => t.fill !== 'toself').map(t => [t.name, t.y.filter(v => v !== null).length]),
+                           colors: c.data.filter(t => t.fill !== 'toself').map(t => [t.legendgroup, t.line.color]),
                            bands: c.data.filter(t => t.fill === 'toself').length,
                            heat: h.data.map(t => [t.name, t.z.flat().filter(v => v !== null).length]),
                            svg: document.querySelectorAll('#curves-plot .main-svg .scatterlayer .trace').length +
@@ -153,6 +156,12 @@ def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp
 
         seen = wait.until(plotted)
         assert sorted(seen["curves"]) == [["casrl (n≤2)", 3], ["pets (n≤2)", 3]], seen
+        # the figures' colours, from GET /methods: CASRL red, PETS blue
+        catalog = httpx.get(f"{api}/methods", timeout=10).json()
+        assert sorted(seen["colors"]) == [["casrl", color("casrl")], ["pets", color("pets")]] == [
+            [m["name"], m["color"]] for m in catalog["methods"] if m["name"] in ("casrl", "pets")], seen
+        assert color("casrl") == "#d62728"
+        assert {m["name"] for m in catalog["methods"]} == set(available_methods()) and catalog["envs"] == available_envs()
         assert seen["bands"] == 2 and sorted(seen["heat"]) == [["casrl", 4], ["pets", 4]] and seen["svg"] >= 4
         summary = wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#summary tbody tr"))
         assert {r.text.split()[1] for r in summary} == {"casrl", "pets"}

@@ -5,18 +5,16 @@
 
 const METRICS = ["return", "violation_rate", "violation_count", "mse_safe", "mse_unsafe", "planning_ms"];
 const PHASES = ["adapt", "eval", "pretrain"];
-// the figures' order and palette (service/results/figures.py), so a method has one colour everywhere
-const ORDER = ["casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo", "maml-no-pretrain"];
-const PALETTE = ["#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f"];
 const REFRESH_MS = 1500;
 const LIST_POLL_MS = 4000;
 
 let current = null; // the active view: {stop()}
 
+// a method's colour, the same as in the figures: GET /methods serves it (loaded before the first view)
+let COLORS = {};
+
 function color(method) {
-  let i = ORDER.indexOf(method);
-  if (i < 0) i = ORDER.length + [...method].reduce((a, c) => a + c.charCodeAt(0), 0);
-  return PALETTE[i % PALETTE.length];
+  return COLORS[method] || "#7f7f7f";
 }
 
 function el(tag, attrs, ...children) {
@@ -422,5 +420,14 @@ function route() {
   current = m ? experimentView(root, m[1]) : listView(root);
 }
 
-window.addEventListener("hashchange", route);
-route();
+async function start() {
+  try {
+    COLORS = Object.fromEntries((await getJSON("/methods")).methods.map((m) => [m.name, m.color]));
+  } catch (e) {
+    console.warn(`method colours: ${e.message}`); // the views still work, in one grey
+  }
+  window.addEventListener("hashchange", route);
+  route();
+}
+
+start();

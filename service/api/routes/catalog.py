@@ -1,0 +1,23 @@
+"""What a spec may name, with how the results draw it: one answer for the CLI, the dashboard
+and a researcher's own scripts, so none of them keeps a copy of the method list or the palette."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from casrl.registry import available_envs
+from casrl.run import PHASES
+from service.api.schemas import CatalogOut, MethodOut
+from service.results.palette import method_colors
+
+router = APIRouter(tags=["catalog"])
+
+
+@router.get("/methods", response_model=CatalogOut)
+def catalog() -> CatalogOut:
+    """Methods (each with its figure colour), environments and phases."""
+    return CatalogOut(
+        methods=[MethodOut(name=m, color=c) for m, c in method_colors().items()],
+        envs=available_envs(),
+        phases=list(PHASES),
+    )

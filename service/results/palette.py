@@ -1,0 +1,26 @@
+"""One colour per method, for the figures and the dashboard alike.
+
+Both draw the same methods side by side, so a method must look the same in a committed
+PNG and in the browser.  The dashboard reads these from ``GET /methods`` instead of
+keeping its own copy.
+"""
+
+from __future__ import annotations
+
+from casrl.registry import available_methods
+
+# appended methods go last, so the earlier methods keep their colours in committed figures
+ORDER = ("casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo", "maml-no-pretrain")
+PALETTE = ("#d62728", "#ff7f0e", "#bcbd22", "#8c564b", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#e377c2", "#7f7f7f")
+
+
+def color(method: str) -> str:
+    """CASRL red, as in the paper; a method outside ``ORDER`` gets a colour from its name."""
+    i = ORDER.index(method) if method in ORDER else len(ORDER) + sum(map(ord, method))
+    return PALETTE[i % len(PALETTE)]
+
+
+def method_colors() -> dict[str, str]:
+    """Every registered method's colour, in the figures' order."""
+    names = [m for m in ORDER if m in available_methods()] + sorted(set(available_methods()) - set(ORDER))
+    return {m: color(m) for m in names}
