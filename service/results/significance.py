@@ -16,35 +16,56 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 from service.results.student_t import CI_LEVEL, t_quantile_two_sided, t_two_sided_p
 
 @dataclass(frozen=True)
-class Welch:
-    """``mean(a) - mean(b)`` with its Welch t-test.  Fields are None where undefined."""
+class _Difference:
+    """What both tests answer: the two means, ``difference`` with its interval, t, df and p;
+    None where undefined, and ``note`` saying why."""
 
-    n_a: int
-    n_b: int
     mean_a: float | None
     mean_b: float | None
     difference: float | None
-    ci_low: float | None
-    ci_high: float | None
-    t: float | None
-    df: float | None
-    p: float | None
+    ci_low: float | None = None
+    ci_high: float | None = None
+    t: float | None = None
+    df: float | None = None
+    p: float | None = None
     note: str | None = None
 
     def as_dict(self) -> dict[str, float | int | str | None]:
         return asdict(self)
 
 
-def _t_test(diff: float, se: float, df: float, level: float) -> tuple[float, float, float, float, float]:
-    """(ci_low, ci_high, t, df, p) of a difference with standard error ``se``: the part both tests share."""
+@dataclass(frozen=True)
+class Welch(_Difference):
+    """``mean(a) - mean(b)`` with its Welch t-test."""
+
+    n_a: int = field(kw_only=True)
+    n_b: int = field(kw_only=True)
+
+
+@dataclass(frozen=True)
+class Paired(_Difference):
+    """``mean(a_s - b_s)`` over the seeds ``s`` both sides have, with its paired t-test."""
+
+    n: int = field(kw_only=True)
+
+
+def _tested(diff: float, se2: float, df: float, level: float, *, no_test: str, exact: str) -> dict[str, float | str | None]:
+    """The interval, t, df and p of a difference with squared standard error ``se2``: the part both tests share.
+
+    With no spread at all the difference is what it is: its interval is the point, and p is
+    0 (``exact``) unless the difference is 0 too, where there is nothing to test (``no_test``).
+    """
+    if se2 <= 0.0:
+        return {"ci_low": diff, "ci_high": diff, "p": None if diff == 0.0 else 0.0, "note": no_test if diff == 0.0 else exact}
+    se = math.sqrt(se2)
     t = diff / se
     half = t_quantile_two_sided(df, level) * se
-    return diff - half, diff + half, t, df, t_two_sided_p(t, df)
+    return {"ci_low": diff - half, "ci_high": diff + half, "t": t, "df": df, "p": t_two_sided_p(t, df)}
 
 
 def _clean(values: Iterable[float | None]) -> list[float]:
@@ -64,37 +85,16 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
     mb = sum(xb) / nb if nb else None
     diff = ma - mb if ma is not None and mb is not None else None
     if na < 2 or nb < 2:
-        return Welch(na, nb, ma, mb, diff, None, None, None, None, None, "needs at least 2 seeds on each side")
+        return Welch(ma, mb, diff, note="needs at least 2 seeds on each side", n_a=na, n_b=nb)
     assert ma is not None and mb is not None and diff is not None
     va = sum((x - ma) ** 2 for x in xa) / (na - 1)
     vb = sum((x - mb) ** 2 for x in xb) / (nb - 1)
     qa, qb = va / na, vb / nb
     se2 = qa + qb
-    if se2 <= 0.0:  # every seed the same on both sides: the difference is what it is
-        if diff == 0.0:
-            return Welch(na, nb, ma, mb, diff, diff, diff, None, None, None, "the same constant on both sides: no test")
-        return Welch(na, nb, ma, mb, diff, diff, diff, None, None, 0.0, "no spread across seeds on either side: p = 0")
-    df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1))
-    return Welch(na, nb, ma, mb, diff, *_t_test(diff, math.sqrt(se2), df, level))
-
-
-@dataclass(frozen=True)
-class Paired:
-    """``mean(a_s - b_s)`` over the seeds ``s`` both sides have, with its paired t-test.  None where undefined."""
-
-    n: int
-    mean_a: float | None
-    mean_b: float | None
-    difference: float | None
-    ci_low: float | None
-    ci_high: float | None
-    t: float | None
-    df: float | None
-    p: float | None
-    note: str | None = None
-
-    def as_dict(self) -> dict[str, float | int | str | None]:
-        return asdict(self)
+    df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1)) if se2 > 0.0 else 0.0
+    return Welch(ma, mb, diff, n_a=na, n_b=nb, **_tested(
+        diff, se2, df, level, no_test="the same constant on both sides: no test",
+        exact="no spread across seeds on either side: p = 0"))
 
 
 def paired(a: Mapping[int, float | None], b: Mapping[int, float | None], level: float = CI_LEVEL) -> Paired:
@@ -110,18 +110,16 @@ def paired(a: Mapping[int, float | None], b: Mapping[int, float | None], level: 
     xa, xb = [float(a[s]) for s in shared], [float(b[s]) for s in shared]  # type: ignore[arg-type]
     n = len(shared)
     if n == 0:
-        return Paired(0, None, None, None, None, None, None, None, None, "no seed on both sides")
+        return Paired(None, None, None, note="no seed on both sides", n=0)
     ma, mb = sum(xa) / n, sum(xb) / n
     d = [x - y for x, y in zip(xa, xb)]
     diff = sum(d) / n
     if n < 2:
-        return Paired(n, ma, mb, diff, None, None, None, None, None, "needs at least 2 seeds that both sides have")
+        return Paired(ma, mb, diff, note="needs at least 2 seeds that both sides have", n=n)
     var = sum((x - diff) ** 2 for x in d) / (n - 1)
-    if var <= 0.0:
-        if diff == 0.0:
-            return Paired(n, ma, mb, diff, diff, diff, None, None, None, "the same difference at every seed: zero")
-        return Paired(n, ma, mb, diff, diff, diff, None, None, 0.0, "the same difference at every seed: p = 0")
-    return Paired(n, ma, mb, diff, *_t_test(diff, math.sqrt(var / n), float(n - 1), level))
+    return Paired(ma, mb, diff, n=n, **_tested(
+        diff, var / n, float(n - 1), level, no_test="the same difference at every seed: zero",
+        exact="the same difference at every seed: p = 0"))
 
 
 __all__ = ["Paired", "Welch", "paired", "welch"]
