@@ -47,6 +47,8 @@ class EnvConfig(_Strict):
 
 
 class EnsembleConfig(_Strict):
+    added_later = frozenset({"input_std_floor", "delta_std_floor"})
+
     members: int = Field(5, ge=1, le=100)
     hidden: list[int] = Field(default_factory=lambda: [200, 200, 200])
     lr: float = Field(1e-3, gt=0)
@@ -58,6 +60,15 @@ class EnsembleConfig(_Strict):
     patience: int | None = Field(
         None, ge=1, description="early stopping: epochs without a better holdout NLL before stopping (None = off); "
         "the best weights are kept"
+    )
+    input_std_floor: float | None = Field(
+        None, gt=0, description="least std (raw units) h's input normaliser scales a dimension by (None = off): on "
+        "feeding the patient's head is static in T_pre (std 1e-4 to 1e-3), so adaptive head poses reach hundreds of "
+        "sigmas for h and for g, which reads h's standardised inputs (docs/feeding.md)"
+    )
+    delta_std_floor: float | None = Field(
+        None, gt=0, description="the same for h's targets, the per-step state changes; g's targets are residuals in "
+        "these units, so a static dimension's floor also bounds g's targets"
     )
 
 

@@ -57,3 +57,34 @@ def test_members_disagree_away_from_data():
     mean_out, _ = model.predict(torch.full((1, 1), 6.0))
     assert mean_out.std(0).item() > 5 * mean_in.std(0).item()
     assert math.isfinite(mean_out.std(0).item())
+
+
+def _static_third_input(n: int, seed: int, offset: float):
+    """Two informative inputs and a third that training never sees move (std 1e-4), like the
+    patient's head in feeding's T_pre; ``offset`` moves it at test time.  The target ignores it."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 3, generator=g) * 4 - 2
+    x[:, 2] = offset + 1e-4 * torch.randn(n, generator=g)
+    y = torch.stack([torch.sin(2 * x[:, 0]) * x[:, 1], x[:, 1] ** 2 - x[:, 0]], -1)
+    return x, y + torch.tensor([0.05, 0.2]) * torch.randn(n, 2, generator=g)
+
+
+def test_an_input_std_floor_keeps_a_dimension_static_in_training_from_blowing_up_later():
+    """Standardised by its own std (1e-4), a 0.05 move of the static input is 500 sigmas and the
+    network extrapolates far; floored at 0.05 it is 1 sigma.  The floor leaves the informative
+    inputs' scaling (std about 1.15) alone."""
+    x, y = _static_third_input(2000, 0, 0.0)
+    errors, stds = {}, {}
+    for floor in (None, 0.05):
+        torch.manual_seed(0)
+        model = GaussianEnsemble(3, 2, members=3, hidden=(64, 64), input_std_floor=floor)
+        model.fit(x, y, torch.optim.Adam(model.parameters(), lr=3e-3), epochs=20, batch_size=128,
+                  generator=torch.Generator().manual_seed(0))
+        errors[floor] = [model.evaluate(*_static_third_input(1000, 10, offset))[1] for offset in (0.0, 0.05)]
+        stds[floor] = model.in_norm.std.clone()
+    assert torch.equal(stds[None][:2], stds[0.05][:2]) and stds[None][2] < 1e-3 and stds[0.05][2] == 0.05
+    # measured (seeds 0 and 1): held-out MSE 0.27 in range; moved by 0.05, 3.4e4-4.9e4 without a floor, 0.6-1.0 with
+    (base, moved), (base_f, moved_f) = errors[None], errors[0.05]
+    assert abs(base_f - base) < 0.1 * base
+    assert moved > 1000 * base
+    assert moved_f < 5 * base_f

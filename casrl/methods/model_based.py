@@ -40,7 +40,10 @@ class ModelBasedMethod(ContextRecorder, Method):
         torch.manual_seed(seed)  # module initialisation below draws from the global RNG
         ec = cfg.ensemble
         self.in_dim = task.feature_dim + task.act_dim
-        self.h = GaussianEnsemble(self.in_dim, task.obs_dim, ec.members, ec.hidden).to(device)
+        self.h = GaussianEnsemble(
+            self.in_dim, task.obs_dim, ec.members, ec.hidden,
+            input_std_floor=ec.input_std_floor, delta_std_floor=ec.delta_std_floor,
+        ).to(device)
         self.h_opt = torch.optim.Adam(self.h.parameters(), lr=ec.lr, weight_decay=ec.weight_decay)
         self.pretrain_data = EpisodicReplay(capacity=10_000)
         # random draws on the hot path come from a generator on the model's device

@@ -103,6 +103,8 @@ class GaussianEnsemble(nn.Module):
         members: int = 5,
         hidden: Sequence[int] = (200, 200, 200),
         activation: str = "silu",
+        input_std_floor: float | None = None,
+        delta_std_floor: float | None = None,
     ) -> None:
         super().__init__()
         self.in_dim, self.out_dim, self.members = in_dim, out_dim, members
@@ -113,8 +115,8 @@ class GaussianEnsemble(nn.Module):
         # soft log-variance bounds (PETS): learned, keep predicted variances in a sane range
         self.max_logvar = nn.Parameter(torch.full((out_dim,), 0.5))
         self.min_logvar = nn.Parameter(torch.full((out_dim,), -10.0))
-        self.in_norm = Normalizer(in_dim)
-        self.out_norm = Normalizer(out_dim)
+        self.in_norm = Normalizer(in_dim, std_floor=input_std_floor)
+        self.out_norm = Normalizer(out_dim, std_floor=delta_std_floor)
 
     # ---- forward -----------------------------------------------------------------
     def forward_normalized(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

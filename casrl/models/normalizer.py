@@ -12,9 +12,13 @@ from torch import nn
 
 
 class Normalizer(nn.Module):
-    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+    def __init__(self, dim: int, eps: float = 1e-6, std_floor: float | None = None) -> None:
+        """``std_floor`` (raw units): the least std a dimension is scaled by.  A dimension that
+        barely moves in the data it is fitted on (the patient's head in T_pre) would otherwise
+        turn a later, ordinary movement into hundreds of sigmas."""
         super().__init__()
         self.eps = eps
+        self.std_floor = std_floor
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
@@ -25,7 +29,8 @@ class Normalizer(nn.Module):
             return
         self.mean.copy_(data.mean(0))
         std = data.std(0, unbiased=False) if data.shape[0] > 1 else torch.ones_like(self.mean)
-        self.std.copy_(torch.where(std < self.eps, torch.ones_like(std), std))
+        std = torch.where(std < self.eps, torch.ones_like(std), std)
+        self.std.copy_(std if self.std_floor is None else std.clamp_min(self.std_floor))
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std

@@ -152,8 +152,10 @@ def _cancel_and_resume(client: TestClient, settings: Settings, db: Database, spe
 
 
 # ----------------------------------------------------------------------------- the committed study
-def test_the_committed_cartpole_study_still_resolves_to_its_run_keys() -> None:
-    """Submitting examples/paper-cartpole.yaml again must keep the committed study's finished jobs.
+@pytest.mark.parametrize(("spec", "export", "at_least"), [("paper-cartpole.yaml", "cartpole", 35),
+                                                          ("paper-feeding.yaml", "feeding-input-clip", 4)])
+def test_the_committed_study_still_resolves_to_its_run_keys(spec: str, export: str, at_least: int) -> None:
+    """Submitting a study's spec again must keep the committed study's finished jobs.
 
     A library change that alters any of their resolved configurations (a new config field
     in the dump, a preset tweak) changes their run keys, and the next submission would
@@ -163,11 +165,11 @@ def test_the_committed_cartpole_study_still_resolves_to_its_run_keys() -> None:
     from service.experiments.spec import load_spec_file
     from svc_helpers import ROOT
 
-    keys = {(p.method, p.seed): run_key(p) for p in load_spec_file(ROOT / "examples/paper-cartpole.yaml").expand()}
-    jobs = json.loads((ROOT / "docs/data/study/cartpole/jobs.json").read_text())
+    keys = {(p.method, p.seed): run_key(p) for p in load_spec_file(ROOT / "examples" / spec).expand()}
+    jobs = json.loads((ROOT / "docs/data/study" / export / "jobs.json").read_text())
     jobs = jobs["jobs"] if isinstance(jobs, dict) else jobs
     finished = [j for j in jobs if j["status"] == "finished"]
-    assert len(finished) >= 35
+    assert len(finished) >= at_least
     changed = sorted(f"{j['method']}/{j['seed']}" for j in finished if keys.get((j["method"], j["seed"])) != j["run_key"])
     assert not changed, f"these finished study jobs would run again: {changed}"
 
@@ -184,3 +186,7 @@ def test_a_field_added_later_stays_out_of_the_dump_at_its_default() -> None:
     from casrl.config import Config
 
     assert Config.model_validate(cartpole).anp.input_clip is None  # a dump without it loads back to the default
+    for floor in ("input_std_floor", "delta_std_floor"):  # off in every preset: nothing the studies ran changes
+        assert floor not in cartpole["ensemble"] and floor not in feeding["ensemble"]
+        floored = resolve_config(RunSpec(env="feeding", method="pets", preset="study", overrides={f"ensemble.{floor}": 0.05}))
+        assert floored.model_dump()["ensemble"][floor] == 0.05
