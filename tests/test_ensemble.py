@@ -3,6 +3,7 @@ import math
 import torch
 
 from casrl.models.ensemble import GaussianEnsemble
+from casrl.models.normalizer import Normalizer
 
 
 def _data(n: int, seed: int):
@@ -88,3 +89,7 @@ def test_an_input_std_floor_keeps_a_dimension_static_in_training_from_blowing_up
     assert abs(base_f - base) < 0.1 * base
     assert moved > 1000 * base
     assert moved_f < 5 * base_f
+    # a floor is the least scale, for a constant dimension too (without one, a constant dimension is scaled by 1)
+    norm = Normalizer(3, std_floor=0.05)
+    norm.fit(torch.stack([torch.zeros(50), 1e-5 * torch.randn(50), torch.randn(50)], -1))
+    assert torch.equal(norm.std[:2], torch.full((2,), 0.05)) and norm.std[2] > 0.5

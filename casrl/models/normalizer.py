@@ -29,8 +29,10 @@ class Normalizer(nn.Module):
             return
         self.mean.copy_(data.mean(0))
         std = data.std(0, unbiased=False) if data.shape[0] > 1 else torch.ones_like(self.mean)
-        std = torch.where(std < self.eps, torch.ones_like(std), std)
-        self.std.copy_(std if self.std_floor is None else std.clamp_min(self.std_floor))
+        if self.std_floor is not None:  # the floor is the scale of a dimension that did not move, constant ones included
+            self.std.copy_(std.clamp_min(self.std_floor))
+        else:
+            self.std.copy_(torch.where(std < self.eps, torch.ones_like(std), std))
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std

@@ -189,6 +189,9 @@ class CatalogOut(BaseModel):
     methods: list[MethodOut] = Field(..., description="every method a spec may name, in the figures' order")
     envs: list[str] = Field(..., description="every environment a spec may name")
     phases: list[str] = Field(..., description="the phases a metric row may belong to")
+    order: list[str] = Field(..., description="the methods with a fixed place in the palette")
+    palette: list[str] = Field(..., description="the colours; a method outside `order` takes "
+                               "palette[(len(order) + sum of its name's code points) % len(palette)], as the figures do")
 
 
 class Check(BaseModel):

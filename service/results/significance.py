@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
+from typing import TypedDict
 
 from service.results.student_t import CI_LEVEL, t_quantile_two_sided, t_two_sided_p
 
@@ -36,7 +37,10 @@ class _Difference:
     note: str | None = None
 
     def as_dict(self) -> dict[str, float | int | str | None]:
-        return asdict(self)
+        """The sample sizes first, then the test, as the API has always listed them."""
+        d = asdict(self)
+        sizes = {k: d.pop(k) for k in ("n", "n_a", "n_b") if k in d}
+        return {**sizes, **d}
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,16 @@ class Paired(_Difference):
     n: int = field(kw_only=True)
 
 
-def _tested(diff: float, se2: float, df: float, level: float, *, no_test: str, exact: str) -> dict[str, float | str | None]:
+class _Tested(TypedDict, total=False):
+    ci_low: float
+    ci_high: float
+    t: float
+    df: float
+    p: float | None
+    note: str
+
+
+def _tested(diff: float, se2: float, df: float, level: float, *, no_test: str, exact: str) -> _Tested:
     """The interval, t, df and p of a difference with squared standard error ``se2``: the part both tests share.
 
     With no spread at all the difference is what it is: its interval is the point, and p is
@@ -91,7 +104,7 @@ def welch(a: Iterable[float | None], b: Iterable[float | None], level: float = C
     vb = sum((x - mb) ** 2 for x in xb) / (nb - 1)
     qa, qb = va / na, vb / nb
     se2 = qa + qb
-    df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1)) if se2 > 0.0 else 0.0
+    df = se2 * se2 / (qa * qa / (na - 1) + qb * qb / (nb - 1)) if se2 > 0.0 else math.nan  # unused without spread
     return Welch(ma, mb, diff, n_a=na, n_b=nb, **_tested(
         diff, se2, df, level, no_test="the same constant on both sides: no test",
         exact="no spread across seeds on either side: p = 0"))

@@ -289,6 +289,21 @@ def test_results_endpoints_are_documented() -> None:
     assert "mean" in schema["components"]["schemas"]["CurveOut"]["properties"]
 
 
+def test_methods_serve_the_figures_colours_and_their_rule(client: TestClient) -> None:
+    from casrl.registry import available_envs, available_methods
+    from service.results.palette import ORDER, color
+
+    body = client.get("/methods").json()
+    names = [m["name"] for m in body["methods"]]
+    assert sorted(names) == sorted(available_methods()) and names[: len(ORDER)] == list(ORDER)  # the figures' order
+    assert all(m["color"] == color(m["name"]) for m in body["methods"]) and body["methods"][0]["color"] == "#d62728"
+    assert body["envs"] == available_envs() and body["phases"] == ["pretrain", "adapt", "eval"]
+    # the rule the dashboard applies to a method this version does not know gives the figures' colour
+    unknown = "some-retired-method"
+    rule = body["palette"][(len(body["order"]) + sum(map(ord, unknown))) % len(body["palette"])]
+    assert rule == color(unknown) and unknown not in names
+
+
 def test_health_reports_a_dead_redis(tmp_path: Path, sqlite_url: str) -> None:
     settings = make_settings(tmp_path, sqlite_url, "redis://127.0.0.1:1/0")
     with TestClient(create_app(settings)) as c:

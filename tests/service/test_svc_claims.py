@@ -87,6 +87,31 @@ def test_welch_edge_cases() -> None:
     assert (apart.difference, apart.p, apart.ci_low, apart.ci_high) == (-0.5, 0.0, -0.5, -0.5)
 
 
+def test_degenerate_tests_answer_whole_records_sizes_first() -> None:
+    """Every field of the no-test answers, in the order the API lists them (sample sizes first)."""
+    no = {"t": None, "df": None}
+    cases = [
+        (welch([0.0, 0.0], [0.0, 0.0]), {"n_a": 2, "n_b": 2, "mean_a": 0.0, "mean_b": 0.0, "difference": 0.0, "ci_low": 0.0,
+                                         "ci_high": 0.0, **no, "p": None, "note": "the same constant on both sides: no test"}),
+        (welch([0.0, 0.0, 0.0], [0.5, 0.5]), {"n_a": 3, "n_b": 2, "mean_a": 0.0, "mean_b": 0.5, "difference": -0.5,
+                                              "ci_low": -0.5, "ci_high": -0.5, **no, "p": 0.0,
+                                              "note": "no spread across seeds on either side: p = 0"}),
+        (welch([1.0], [2.0, 3.0]), {"n_a": 1, "n_b": 2, "mean_a": 1.0, "mean_b": 2.5, "difference": -1.5, "ci_low": None,
+                                    "ci_high": None, **no, "p": None, "note": "needs at least 2 seeds on each side"}),
+        (paired({0: 1.0, 1: 2.0}, {0: 1.0, 1: 2.0}), {"n": 2, "mean_a": 1.5, "mean_b": 1.5, "difference": 0.0, "ci_low": 0.0,
+                                                      "ci_high": 0.0, **no, "p": None,
+                                                      "note": "the same difference at every seed: zero"}),
+        (paired({0: 1.0, 1: 2.0}, {0: 0.0, 1: 1.0}), {"n": 2, "mean_a": 1.5, "mean_b": 0.5, "difference": 1.0, "ci_low": 1.0,
+                                                      "ci_high": 1.0, **no, "p": 0.0,
+                                                      "note": "the same difference at every seed: p = 0"}),
+        (paired({0: 1.0}, {1: 2.0}), {"n": 0, "mean_a": None, "mean_b": None, "difference": None, "ci_low": None,
+                                      "ci_high": None, **no, "p": None, "note": "no seed on both sides"}),
+    ]
+    for result, want in cases:
+        got = result.as_dict()
+        assert got == want and list(got) == list(want), (got, want)
+
+
 # ----------------------------------------------------------------------------- verdicts
 def _test(diff: float, low: float, high: float, p: float, mean_b: float = 1.0) -> dict[str, Any]:
     return {"difference": diff, "ci_low": low, "ci_high": high, "p": p, "mean_b": mean_b}

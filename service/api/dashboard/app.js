@@ -10,11 +10,14 @@ const LIST_POLL_MS = 4000;
 
 let current = null; // the active view: {stop()}
 
-// a method's colour, the same as in the figures: GET /methods serves it (loaded before the first view)
-let COLORS = {};
+// a method's colour, the same as in the figures: GET /methods serves the colours and the rule for
+// a method it does not list (loaded before the first view)
+let CATALOG = { colors: {}, order: [], palette: ["#7f7f7f"] };
 
 function color(method) {
-  return COLORS[method] || "#7f7f7f";
+  if (CATALOG.colors[method]) return CATALOG.colors[method];
+  const i = CATALOG.order.length + [...method].reduce((a, c) => a + c.codePointAt(0), 0);
+  return CATALOG.palette[i % CATALOG.palette.length];
 }
 
 function el(tag, attrs, ...children) {
@@ -32,8 +35,8 @@ function el(tag, attrs, ...children) {
   return node;
 }
 
-async function getJSON(path) {
-  const r = await fetch(path, { headers: { Accept: "application/json" } });
+async function getJSON(path, signal) {
+  const r = await fetch(path, { headers: { Accept: "application/json" }, signal });
   if (!r.ok) {
     let msg = r.statusText;
     try { const b = await r.json(); msg = b.message || b.detail || msg; } catch (e) { /* not JSON */ }
@@ -421,10 +424,15 @@ function route() {
 }
 
 async function start() {
+  const abort = new AbortController();
+  const timer = setTimeout(() => abort.abort(), 3000); // a hung request must not keep the page blank
   try {
-    COLORS = Object.fromEntries((await getJSON("/methods")).methods.map((m) => [m.name, m.color]));
+    const c = await getJSON("/methods", abort.signal);
+    CATALOG = { colors: Object.fromEntries(c.methods.map((m) => [m.name, m.color])), order: c.order, palette: c.palette };
   } catch (e) {
     console.warn(`method colours: ${e.message}`); // the views still work, in one grey
+  } finally {
+    clearTimeout(timer);
   }
   window.addEventListener("hashchange", route);
   route();

@@ -8,16 +8,19 @@ from fastapi import APIRouter
 from casrl.registry import available_envs
 from casrl.run import PHASES
 from service.api.schemas import CatalogOut, MethodOut
-from service.results.palette import method_colors
+from service.results.palette import ORDER, PALETTE, method_colors
 
 router = APIRouter(tags=["catalog"])
 
 
 @router.get("/methods", response_model=CatalogOut)
 def catalog() -> CatalogOut:
-    """Methods (each with its figure colour), environments and phases."""
+    """Methods (each with its figure colour), environments, phases, and the palette's rule for a
+    method this version does not know (one in an imported experiment, say)."""
     return CatalogOut(
         methods=[MethodOut(name=m, color=c) for m, c in method_colors().items()],
         envs=available_envs(),
         phases=list(PHASES),
+        order=list(ORDER),
+        palette=list(PALETTE),
     )
