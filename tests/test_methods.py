@@ -25,6 +25,7 @@ def test_method_smoke_schema_and_exact_resume(method):
     for r in sink.records:
         assert set(METRIC_NAMES) <= set(r["metrics"])
         assert 0 <= r["metrics"]["violation_rate"] <= 1
+        assert "food_delivered" not in r["metrics"]  # the cart-pole declares no outcome counts
     assert len([r for r in sink.records if r["phase"] == "eval"]) == 2
     # resume from the checkpoint after the first adaptive episode
     first_adapt = next(i for i, r in enumerate(sink.records) if r["phase"] == "adapt")
@@ -48,6 +49,7 @@ def test_method_runs_on_the_feeding_robot(method):
     for r in sink.records:
         assert set(METRIC_NAMES) <= set(r["metrics"])
         assert r["metrics"]["steps"] == 5
+        assert all(0 <= r["metrics"][k] <= 4 for k in ("food_delivered", "food_spilled"))  # 4 particles on the spoon
     assert set(sink.records[-1]["params"]) == {"a_f", "a_theta", "a_phi", "a_psi"}
 
 

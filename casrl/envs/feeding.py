@@ -137,6 +137,9 @@ class FeedingEnv(gym.Env[np.ndarray, np.ndarray]):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    #: ``info`` counts whose value at an episode's last step is its outcome; ``casrl.run`` stores them
+    #: with the episode's metrics, so a low violation rate can be read beside whether the food arrived
+    episode_info_metrics = ("food_delivered", "food_spilled")
 
     def __init__(
         self,
