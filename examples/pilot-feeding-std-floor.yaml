@@ -10,6 +10,7 @@
 # Compare with the same seeds of the feeding re-run (examples/paper-feeding.yaml, which has
 # the same settings without the floors): the same seeds meet the same episodes.
 # Budget: 2 methods x 2 seeds = 4 jobs, each as a paper-feeding job (15 + 20 + 10 episodes).
+# Result (docs/results.md, "A pilot: h's normaliser floors"): not adopted; the floors stay off.
 name: pilot-feeding-std-floor
 env: feeding
 methods:
