@@ -117,7 +117,7 @@ def run_episode(
         "steps": float(steps),
         **{k: float(v) for k, v in train_info.items()},
         # the task's own outcome counts (feeding: food delivered and spilled), from the last step's info
-        **{k: float(info[k]) for k in getattr(env.unwrapped, "episode_info_metrics", ())},
+        **{k: float(info[k]) for k in getattr(getattr(env, "unwrapped", env), "episode_info_metrics", ())},
     }
     return {"phase": plan.phase, "episode": plan.index, "cell": plan.cell, "params": plan.params, "metrics": metrics}
 
