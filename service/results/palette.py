@@ -7,7 +7,7 @@ keeping its own copy.
 
 from __future__ import annotations
 
-from casrl.registry import available_methods
+from service.experiments.spec import known_methods
 
 # appended methods go last, so the earlier methods keep their colours in committed figures
 ORDER = ("casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "pcpo", "maml-no-pretrain")
@@ -21,6 +21,6 @@ def color(method: str) -> str:
 
 
 def method_colors() -> dict[str, str]:
-    """Every registered method's colour, in the figures' order."""
-    names = [m for m in ORDER if m in available_methods()] + sorted(set(available_methods()) - set(ORDER))
-    return {m: color(m) for m in names}
+    """The colour of every method a spec may name, in the figures' order."""
+    known = known_methods()  # sorted
+    return {m: color(m) for m in [m for m in ORDER if m in known] + [m for m in known if m not in ORDER]}

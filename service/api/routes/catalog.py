@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from casrl.registry import available_envs
 from casrl.run import PHASES
 from service.api.schemas import CatalogOut, MethodOut
+from service.experiments.spec import known_envs
 from service.results.palette import ORDER, PALETTE, method_colors
 
 router = APIRouter(tags=["catalog"])
@@ -19,7 +19,7 @@ def catalog() -> CatalogOut:
     method this version does not know (one in an imported experiment, say)."""
     return CatalogOut(
         methods=[MethodOut(name=m, color=c) for m, c in method_colors().items()],
-        envs=available_envs(),
+        envs=known_envs(),
         phases=list(PHASES),
         order=list(ORDER),
         palette=list(PALETTE),
