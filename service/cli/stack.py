@@ -351,7 +351,8 @@ class Stack:
         self._halt.set()
         with self._lock:  # no restart can race the shutdown
             pass
-        if self._thread is not None:
+        # a TERM can land between creating the supervisor and starting it: an unstarted thread cannot be joined
+        if self._thread is not None and self._thread.ident is not None:
             self._thread.join(timeout=5)
         workers = [c for c in self.children if c.is_worker and c.proc is not None]
         others = [c for c in self.children if not c.is_worker and c.proc is not None]
