@@ -21,7 +21,6 @@ The last line is JSON.  Numbers depend on the checkpoint; the command is the too
 from __future__ import annotations
 
 import argparse
-import io
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -31,7 +30,7 @@ import torch
 
 from casrl import RunSpec
 from casrl.buffer import Episode
-from casrl.checkpoint import DirectoryCheckpointStore
+from casrl.checkpoint import DirectoryCheckpointStore, load_latest
 from casrl.envs.cartpole_swingup import rk4_step
 from casrl.planning.rollout import sample_trajectories
 from casrl.registry import make_env, make_task, method_class
@@ -44,11 +43,10 @@ def load(run_dir: Path):
     cfg = resolve_config(spec)
     task = make_task(spec.env, cfg.env.episode_steps)
     method = method_class(spec.method)(cfg, task, torch.device("cpu"), spec.seed)
-    latest = DirectoryCheckpointStore(run_dir / "checkpoints").latest()
+    latest = load_latest(DirectoryCheckpointStore(run_dir / "checkpoints"), map_location="cpu")
     if latest is None:
         raise SystemExit(f"no checkpoint under {run_dir / 'checkpoints'}")
-    state = torch.load(io.BytesIO(latest[1]), weights_only=False, map_location="cpu")
-    method.load_state_dict(state["method"])
+    method.load_state_dict(latest[1]["method"])
     return spec, cfg, task, method, latest[0]
 
 

@@ -9,7 +9,6 @@ produces the same numbers as an uninterrupted one.
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from collections.abc import Callable
@@ -20,7 +19,7 @@ import numpy as np
 import torch
 
 from casrl.buffer import Episode
-from casrl.checkpoint import CheckpointStore
+from casrl.checkpoint import CheckpointStore, encode_state, load_latest
 from casrl.config import Config, build_config
 from casrl.device import select_device, set_threads
 from casrl.methods.base import Method
@@ -123,9 +122,12 @@ def run_episode(
 
 
 def _serialize(state: dict[str, Any]) -> bytes:
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    return buf.getvalue()
+    """The run state as a checkpoint: tensors and plain data only, sealed with its SHA-256.
+
+    It is read back with ``torch.load(weights_only=True)`` (``casrl.checkpoint``), so it can
+    never carry code, and a torn or altered file is detected instead of resumed from.
+    """
+    return encode_state(state)
 
 
 def resolve_config(spec: RunSpec) -> Config:
@@ -162,8 +164,9 @@ def run(
     )
 
     done = 0
-    if resume and (latest := checkpoint_store.latest()) is not None:
-        state = torch.load(io.BytesIO(latest[1]), weights_only=False, map_location=device)
+    # the newest checkpoint that verifies (a bad one is set aside), read with weights_only=True
+    if resume and (latest := load_latest(checkpoint_store, map_location=device)) is not None:
+        state = latest[1]
         if state["fingerprint"] != fingerprint:
             raise ValueError("the checkpoint belongs to a different run specification or configuration")
         method.load_state_dict(state["method"])
