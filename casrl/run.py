@@ -23,11 +23,15 @@ from casrl.checkpoint import CheckpointStore, encode_state, load_latest
 from casrl.config import Config, build_config
 from casrl.device import select_device, set_threads
 from casrl.methods.base import Method
+from casrl.planning.cem import PlanningStopped
+from casrl.planning.mpc import stop_check, throttled
 from casrl.registry import disturbance_space, make_env, make_task, method_class
 from casrl.sinks import MetricsSink
 from casrl.spec import RunSpec
 
 PHASES = ("pretrain", "adapt", "eval")
+#: while a control step plans, ``should_stop`` is asked at most this often (``casrl.planning.mpc.throttled``)
+PLANNER_POLL_S = 0.2
 
 
 class RunStopped(Exception):
@@ -85,7 +89,14 @@ def run_episode(
         if should_stop is not None and should_stop():
             raise RunStopped(f"stopped during {plan.phase} episode {plan.index}")
         t0 = time.perf_counter()
-        action = method.act(obs, plan.phase)
+        try:
+            # the planner polls should_stop between CEM iterations and horizon steps too (a few
+            # times a second at most): at a large population one control step takes minutes,
+            # a cancel must not wait for it
+            with stop_check(throttled(should_stop, PLANNER_POLL_S)):
+                action = method.act(obs, plan.phase)
+        except PlanningStopped:
+            raise RunStopped(f"stopped while planning in {plan.phase} episode {plan.index}") from None
         plan_s += time.perf_counter() - t0
         next_obs, reward, terminated, truncated, info = env.step(action)
         unsafe = bool(info["cost"] > 0)

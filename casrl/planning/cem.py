@@ -14,6 +14,11 @@ action the controller executes.  ``cem.kind`` picks one of them:
 ``cem.execute`` chooses what is executed: the single best sample (the paper: "the
 first element of the most preferred sequence") or the mean of the last elites
 (mbrl-lib's ``return_mean_elites``), which does not reward a lucky draw.
+
+Both take an optional ``should_stop`` check, polled before every iteration: at a large
+population one iteration takes seconds, and a cancel must not wait for the whole
+optimisation (:class:`PlanningStopped`).  The check draws no random numbers, so a run
+that is never stopped computes the very same numbers with or without it.
 """
 
 from __future__ import annotations
@@ -25,6 +30,23 @@ from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+StopCheck = Callable[[], bool]
+
+
+class PlanningStopped(Exception):
+    """A planner's ``should_stop`` fired mid-optimisation; no action was chosen.
+
+    The run loop turns it into :class:`casrl.run.RunStopped` (the episode in flight is
+    abandoned, as a stop between environment steps abandons it).
+    """
+
+
+def check_stop(should_stop: StopCheck | None) -> None:
+    """Raises :class:`PlanningStopped` when ``should_stop`` says so (None: never)."""
+    if should_stop is not None and should_stop():
+        raise PlanningStopped("stop requested while planning")
 
 
 class CEMConfig(BaseModel):
@@ -150,21 +172,28 @@ class CEM:
             centre[:-1] = self._warm[1:]
         return centre
 
-    def optimize(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-        """Return the ``(horizon, act_dim)`` sequence to execute the first action of."""
+    def optimize(
+        self, score: Callable[[torch.Tensor], torch.Tensor], should_stop: StopCheck | None = None
+    ) -> torch.Tensor:
+        """Return the ``(horizon, act_dim)`` sequence to execute the first action of.
+
+        ``should_stop`` is polled before each iteration; when it fires,
+        :class:`PlanningStopped` is raised and the warm start is left as it was.
+        """
         if self.cfg.kind == "icem":
-            return self._optimize_icem(score)
-        return self._optimize_cem(score)
+            return self._optimize_icem(score, should_stop)
+        return self._optimize_cem(score, should_stop)
 
     def _search(self) -> _Search:
         mean = self._initial_mean()
         return _Search(mean, self.init_var.expand_as(mean).clone(), mean)
 
-    def _optimize_cem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    def _optimize_cem(self, score: Callable[[torch.Tensor], torch.Tensor], should_stop: StopCheck | None) -> torch.Tensor:
         cfg = self.cfg
         s = self._search()
         a = cfg.truncation
         for _ in range(cfg.iterations):
+            check_stop(should_stop)
             if cfg.clip_variance_to_bounds:
                 room = torch.minimum(s.mean - self.low, self.high - s.mean).clamp_min(0.0)
                 s.var = torch.minimum(s.var, (room / a) ** 2)
@@ -175,13 +204,14 @@ class CEM:
         self._warm = s.chosen(cfg.execute)
         return self._warm
 
-    def _optimize_icem(self, score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    def _optimize_icem(self, score: Callable[[torch.Tensor], torch.Tensor], should_stop: StopCheck | None) -> torch.Tensor:
         cfg = self.cfg
         s = self._search()
         carried: torch.Tensor | None = None
         pops = cfg.populations()
         n_keep = int(round(cfg.keep_elites * cfg.elites))
         for i, pop in enumerate(pops):
+            check_stop(should_stop)
             extra = []
             if i == 0 and self._shifted is not None and cfg.warm_start:
                 extra.append(self._shifted)

@@ -3,6 +3,13 @@
 Every model-based method plans through this one class; what differs between them is
 the :class:`~casrl.planning.rollout.StepFn` they hand it (h + g for CASRL, the ensemble
 alone for PETS, the adapted network for MAML) and which constraint terms are on.
+
+A plan can be stopped part-way: ``should_stop`` (passed to :meth:`MPCPlanner.plan`, or
+set for every planner call inside a block by :func:`stop_check`, as the run loop does) is
+polled before each CEM iteration and before each horizon step of a rollout, and
+:class:`~casrl.planning.cem.PlanningStopped` is raised when it fires.  At a large
+population one iteration takes seconds and one horizon step a fraction of that, so a
+cancelled job stops within about a horizon step instead of after the whole plan.
 """
 
 from __future__ import annotations
@@ -10,6 +17,9 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import sys
+import time
+from collections.abc import Callable, Iterator
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Literal
 
@@ -17,9 +27,71 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from casrl.envs.task import TaskSpec
-from casrl.planning.cem import CEM, CEMConfig
+from casrl.planning.cem import CEM, CEMConfig, StopCheck, check_stop
 from casrl.planning.objective import augmented_return, cvar, default_lambda
-from casrl.planning.rollout import ParticleLayout, StepFn, sample_trajectories
+from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, sample_trajectories
+
+#: the stop check of the block running now (:func:`stop_check`); a plan without its own uses it
+_STOP_CHECK: ContextVar[StopCheck | None] = ContextVar("casrl_planner_stop_check", default=None)
+
+
+@contextlib.contextmanager
+def stop_check(should_stop: StopCheck | None) -> Iterator[None]:
+    """Every :meth:`MPCPlanner.plan` inside the block polls ``should_stop`` (None: none does).
+
+    Why ambient rather than an argument of ``Method.act``: methods call their planner
+    themselves (model-based ones through ``ModelBasedMethod.plan``, MAML and the oracle
+    directly), and the run loop, which owns the stop check, should not depend on each of
+    them forwarding it.  The run loop sets it around an episode (``casrl.run.run_episode``).
+    """
+    token = _STOP_CHECK.set(should_stop)
+    try:
+        yield
+    finally:
+        _STOP_CHECK.reset(token)
+
+
+def throttled(should_stop: StopCheck | None, interval_s: float) -> StopCheck | None:
+    """``should_stop``, asked at most once per ``interval_s`` (counted from now); False in between.
+
+    Why: a plan polls before every CEM iteration and horizon step, thousands of times a
+    second on a small population.  The caller's check may cost a lock or a read, and a
+    caller may count its calls as control steps; throttled, a plan that finishes within
+    ``interval_s`` never calls it, and a long one calls it a few times a second, which
+    delays a stop by at most ``interval_s``.
+    """
+    if should_stop is None:
+        return None
+    last = time.monotonic()
+
+    def check() -> bool:
+        nonlocal last
+        now = time.monotonic()
+        if now - last < interval_s:
+            return False
+        last = now
+        return should_stop()
+
+    return check
+
+
+def _checked_step(step: StepFn, should_stop: StopCheck) -> StepFn:
+    """``step`` with ``should_stop`` polled before every call, i.e. before every horizon step.
+
+    The wrapped step computes exactly what ``step`` computes; a :class:`JointStep` stays a
+    ``JointStep`` (its first step too), so the rollout takes the same path.
+    """
+
+    def guard(fn: Callable) -> Callable:  # type: ignore[type-arg]
+        def checked(*args: object) -> object:
+            check_stop(should_stop)
+            return fn(*args)
+
+        return checked
+
+    if isinstance(step, JointStep):
+        return JointStep(guard(step.fn), guard(step.first) if step.first is not None else None)
+    return guard(step)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -215,14 +287,28 @@ class MPCPlanner:
 
     @torch.no_grad()
     def plan(
-        self, obs: torch.Tensor, step: StepFn, with_prior: bool, constraints: Constraints | None = None
+        self,
+        obs: torch.Tensor,
+        step: StepFn,
+        with_prior: bool,
+        constraints: Constraints | None = None,
+        should_stop: StopCheck | None = None,
     ) -> torch.Tensor:
-        """First action of the chosen sequence for the current state."""
+        """First action of the chosen sequence for the current state.
+
+        ``should_stop`` (default: the enclosing :func:`stop_check`'s) is polled before each
+        CEM iteration and each horizon step; :class:`~casrl.planning.cem.PlanningStopped`
+        is raised when it fires.
+        """
         obs = obs.to(self.device, torch.float32)
         # steps that cast their weights once themselves skip autocast (a cast per op per call)
         own = getattr(step, "handles_dtype", False)
+        if should_stop is None:
+            should_stop = _STOP_CHECK.get()
+        if should_stop is not None:
+            step = _checked_step(step, should_stop)
         with contextlib.nullcontext() if own else self.autocast():
-            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints))
+            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints), should_stop)
         return seq[0].clamp(self.low, self.high)
 
     def state_dict(self) -> dict:
