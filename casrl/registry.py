@@ -19,6 +19,7 @@ METHODS: dict[str, str] = {
     "maml": "casrl.methods.maml:MAML",
     "maml-no-pretrain": "casrl.methods.maml:MAMLNoPretrain",
     "pcpo": "casrl.methods.pcpo:PCPO",
+    "oracle": "casrl.methods.oracle:Oracle",
 }
 
 

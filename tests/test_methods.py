@@ -5,6 +5,7 @@ import pytest
 
 from casrl import RunSpec, available_methods, run
 from casrl.checkpoint import MemoryCheckpointStore
+from casrl.registry import method_class
 from casrl.sinks import METRIC_NAMES, ListSink
 from resume_helpers import assert_same_numbers
 
@@ -41,7 +42,7 @@ FEEDING_TINY = {"env.episode_steps": 5, "eval.grid_size": 1, "adapt_episodes": 2
                 "pretrain.random_episodes": 1, "pretrain.mpc_episodes": 1}
 
 
-@pytest.mark.parametrize("method", available_methods())
+@pytest.mark.parametrize("method", [m for m in available_methods() if method_class(m).envs is None or "feeding" in method_class(m).envs])
 def test_method_runs_on_the_feeding_robot(method):
     sink = ListSink()
     run(RunSpec(env="feeding", method=method, seed=0, preset="smoke", overrides=FEEDING_TINY), sink, MemoryCheckpointStore())

@@ -8,6 +8,7 @@ every method's metrics, checkpoints and resume semantics identical by constructi
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -26,6 +27,8 @@ class Method(ABC):
     pretrains: ClassVar[bool] = True
     #: pydantic model validating ``cfg.method`` (method-specific settings); None = must be empty
     settings_model: ClassVar[type | None] = None
+    #: the environments the method can run on (None = all); checked when a run is configured
+    envs: ClassVar[tuple[str, ...] | None] = None
 
     @classmethod
     def validate_settings(cls, settings: dict[str, Any]) -> None:
@@ -53,6 +56,13 @@ class Method(ABC):
     @abstractmethod
     def begin_episode(self, phase: str) -> None:
         """A new episode with fresh (hidden) dynamics: drop the context, reset warm starts."""
+
+    def reveal(self, params: Mapping[str, float]) -> None:
+        """The episode's hidden parameters, handed over before it starts.
+
+        Learning methods ignore them (adapting to what they hide is the task); only a
+        privileged reference such as the oracle plans with them.
+        """
 
     @abstractmethod
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray: ...

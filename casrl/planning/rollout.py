@@ -69,6 +69,22 @@ class JointStep:
         return nxt[:, :m], nxt[:, m:]
 
 
+class TrajectoryStep:
+    """A model that rolls the whole horizon in one call: ``trajectory(state0, acts) -> states``.
+
+    ``state0`` is ``(E, M, D)``, ``acts`` every step's ``(H, E, M, A)`` actions, and the
+    result the ``(H + 1, E, M, D)`` states, ``state0`` first.  For deterministic models
+    whose step is cheaper than a dispatch per horizon step (the oracle's true dynamics,
+    one compiled loop over rows and steps); rewards, the unsafe test and everything after
+    are scored exactly as for a step-by-step rollout.
+    """
+
+    handles_dtype = True
+
+    def __init__(self, trajectory: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> None:
+        self.trajectory = trajectory
+
+
 @dataclass
 class Rollout:
     """Per-candidate results over the rollout's *distinct* rows.
@@ -171,8 +187,13 @@ def sample_trajectories(
     horizon = actions.shape[1]
     E, M = layout.members, layout.rows
     state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
-    prior = state.clone() if with_prior else None
     acts = _row_actions(actions, E, per)  # (H, E, M, A): laid out once per rollout
+    if isinstance(step, TrajectoryStep):
+        if with_prior or shuffle_each_step:
+            raise ValueError("a TrajectoryStep rolls deterministic learned rows only (no prior block, no TS-1)")
+        states = step.trajectory(state, acts)
+        return _plain_rollout(task, layout, per, states, None, acts, None)
+    prior = state.clone() if with_prior else None
     traj, pre, prior_traj = [state], [], []  # scored after the loop, as in _sample_joint
     for t in range(horizon):
         if shuffle_each_step:
@@ -185,10 +206,25 @@ def sample_trajectories(
         traj.append(state)
         if with_prior:
             prior_traj.append(prior)
-    states = torch.stack(traj)  # (H + 1, E, M, D)
-    rewards = _rewards(task, torch.stack(pre) if shuffle_each_step else states[:-1], acts, states[1:])
+    return _plain_rollout(
+        task, layout, per, torch.stack(traj), torch.stack(pre) if shuffle_each_step else None, acts,
+        torch.stack(prior_traj) if with_prior else None,
+    )
+
+
+def _plain_rollout(
+    task: TaskSpec,
+    layout: ParticleLayout,
+    per: int,
+    states: torch.Tensor,
+    pre: torch.Tensor | None,
+    acts: torch.Tensor,
+    prior_states: torch.Tensor | None,
+) -> Rollout:
+    """Score a rollout's ``(H + 1, E, M, D)`` learned states (and ``(H, E, M, D)`` prior ones)."""
+    rewards = _rewards(task, pre if pre is not None else states[:-1], acts, states[1:])
     unsafe = task.unsafe(states[1:])
-    prior_unsafe = task.unsafe(torch.stack(prior_traj)) if with_prior else None
+    prior_unsafe = task.unsafe(prior_states) if prior_states is not None else None
 
     def cand(x: torch.Tensor) -> torch.Tensor:  # (H, E, M) -> (pop, E * per, H)
         return layout.to_candidates(x.permute(1, 2, 0), per)
@@ -197,7 +233,7 @@ def sample_trajectories(
         rewards=cand(rewards),
         unsafe=cand(unsafe),
         prior_unsafe=cand(prior_unsafe) if prior_unsafe is not None else None,
-        final=layout.to_candidates(state, per),
+        final=layout.to_candidates(states[-1], per),
         learned_per=per,
         prior_per=per,
     )

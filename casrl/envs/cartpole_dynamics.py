@@ -1,0 +1,204 @@
+"""The cart-pole's true dynamics over many rows at once: what the oracle plans with.
+
+:func:`casrl.envs.cartpole_swingup.rk4_step` advances one simulator; a planner asks for
+the next state of every candidate's row at every horizon step (about 80 rows x 20 steps
+x 3 CEM iterations per control step at the study preset).  Two implementations of the
+same RK4 (ZOH force, ``substeps`` equal sub-intervals, float64), chosen by device:
+
+* :func:`rk4_rows_torch`, plain torch on an ``(N, 4)`` state: runs on any device with no
+  host synchronisation.  On a CPU it is dispatch-bound (about 90 small ops per RK4
+  sub-step): measured 430 ms per control step at the study preset, where the numpy
+  path of the old bench took 131-146 ms.
+* :func:`rk4_rows_cpu`, the same arithmetic as one compiled loop over rows (numba), for
+  CPU tensors: about 9 ms per control step, compute-bound on ``sin``/``cos``.
+  ``torch.compile`` of the torch version was as fast once compiled (5.7 ms) but took
+  163 s to compile cold and 14 s from the on-disk cache, per process; numba's cached
+  compile takes under a second.
+
+Both agree with the environment's own integrator to float64 rounding (tests).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from casrl.envs.cartpole_swingup import CONTROL_DT, FRICTION, GRAVITY
+
+__all__ = ["CartPoleDynamics", "rk4_rows_cpu", "rk4_rows_torch", "rk4_trajectory_cpu"]
+
+
+def rk4_rows_torch(
+    state: torch.Tensor,
+    u: torch.Tensor,
+    params: Mapping[str, float],
+    dt: float = CONTROL_DT,
+    substeps: int = 10,
+    b: float = FRICTION,
+    g: float = GRAVITY,
+) -> torch.Tensor:
+    """One control step for every row of ``state`` ``(N, 4)`` under forces ``u`` ``(N,)`` (N)."""
+    l, p_m, c_m = float(params["l"]), float(params["p_m"]), float(params["c_m"])
+    m_tot = c_m + p_m
+    h = dt / substeps
+    x, xd, th, thd = state.unbind(-1)
+
+    def accel(xd: torch.Tensor, th: torch.Tensor, thd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        s, c = torch.sin(th), torch.cos(th)
+        denom = 4.0 * m_tot - 3.0 * p_m * c * c
+        force = u - b * xd
+        xdd = (-2.0 * p_m * l * thd * thd * s + 3.0 * p_m * g * s * c + 4.0 * force) / denom
+        thdd = (-3.0 * p_m * l * thd * thd * s * c + 6.0 * m_tot * g * s + 6.0 * force * c) / (l * denom)
+        return xdd, thdd
+
+    for _ in range(int(substeps)):
+        a1, b1 = accel(xd, th, thd)
+        xd2, th2, thd2 = xd + 0.5 * h * a1, th + 0.5 * h * thd, thd + 0.5 * h * b1
+        a2, b2 = accel(xd2, th2, thd2)
+        xd3, th3, thd3 = xd + 0.5 * h * a2, th + 0.5 * h * thd2, thd + 0.5 * h * b2
+        a3, b3 = accel(xd3, th3, thd3)
+        xd4, th4, thd4 = xd + h * a3, th + h * thd3, thd + h * b3
+        a4, b4 = accel(xd4, th4, thd4)
+        x = x + (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
+        th = th + (h / 6.0) * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
+        xd = xd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        thd = thd + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+    return torch.stack([x, xd, th, thd], -1)
+
+
+_KERNEL = None
+
+
+def _kernel():  # noqa: ANN202 - a numba dispatcher
+    """The compiled loop over rows and horizon steps, built on first use (numba's import costs ~0.5 s)."""
+    global _KERNEL
+    if _KERNEL is None:
+        from numba import njit
+
+        @njit(cache=True)
+        def rk4_trajectory(state0, u, l, p_m, c_m, dt, substeps, b, g, out):  # noqa: ANN001, ANN202
+            h = dt / substeps
+            m_tot = c_m + p_m
+            for i in range(state0.shape[0]):
+                x, xd, th, thd = state0[i, 0], state0[i, 1], state0[i, 2], state0[i, 3]
+                for t in range(u.shape[0]):
+                    ui = u[t, i]
+                    for _ in range(substeps):
+                        s, c = np.sin(th), np.cos(th)
+                        den, fo = 4.0 * m_tot - 3.0 * p_m * c * c, ui - b * xd
+                        a1 = (-2.0 * p_m * l * thd * thd * s + 3.0 * p_m * g * s * c + 4.0 * fo) / den
+                        b1 = (-3.0 * p_m * l * thd * thd * s * c + 6.0 * m_tot * g * s + 6.0 * fo * c) / (l * den)
+                        xd2, th2, thd2 = xd + 0.5 * h * a1, th + 0.5 * h * thd, thd + 0.5 * h * b1
+                        s, c = np.sin(th2), np.cos(th2)
+                        den, fo = 4.0 * m_tot - 3.0 * p_m * c * c, ui - b * xd2
+                        a2 = (-2.0 * p_m * l * thd2 * thd2 * s + 3.0 * p_m * g * s * c + 4.0 * fo) / den
+                        b2 = (-3.0 * p_m * l * thd2 * thd2 * s * c + 6.0 * m_tot * g * s + 6.0 * fo * c) / (l * den)
+                        xd3, th3, thd3 = xd + 0.5 * h * a2, th + 0.5 * h * thd2, thd + 0.5 * h * b2
+                        s, c = np.sin(th3), np.cos(th3)
+                        den, fo = 4.0 * m_tot - 3.0 * p_m * c * c, ui - b * xd3
+                        a3 = (-2.0 * p_m * l * thd3 * thd3 * s + 3.0 * p_m * g * s * c + 4.0 * fo) / den
+                        b3 = (-3.0 * p_m * l * thd3 * thd3 * s * c + 6.0 * m_tot * g * s + 6.0 * fo * c) / (l * den)
+                        xd4, th4, thd4 = xd + h * a3, th + h * thd3, thd + h * b3
+                        s, c = np.sin(th4), np.cos(th4)
+                        den, fo = 4.0 * m_tot - 3.0 * p_m * c * c, ui - b * xd4
+                        a4 = (-2.0 * p_m * l * thd4 * thd4 * s + 3.0 * p_m * g * s * c + 4.0 * fo) / den
+                        b4 = (-3.0 * p_m * l * thd4 * thd4 * s * c + 6.0 * m_tot * g * s + 6.0 * fo * c) / (l * den)
+                        x += (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
+                        th += (h / 6.0) * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
+                        xd += (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+                        thd += (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                    out[t, i, 0], out[t, i, 1], out[t, i, 2], out[t, i, 3] = x, xd, th, thd
+
+        _KERNEL = rk4_trajectory
+    return _KERNEL
+
+
+def rk4_trajectory_cpu(
+    state0: np.ndarray,
+    u: np.ndarray,
+    params: Mapping[str, float],
+    dt: float = CONTROL_DT,
+    substeps: int = 10,
+    b: float = FRICTION,
+    g: float = GRAVITY,
+) -> np.ndarray:
+    """``H`` control steps of every row: ``state0`` ``(N, 4)``, forces ``u`` ``(H, N)`` -> ``(H, N, 4)``
+    (the states after each step), float64, as one compiled loop."""
+    state0 = np.ascontiguousarray(state0, dtype=np.float64)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    out = np.empty((u.shape[0], *state0.shape))
+    _kernel()(state0, u, float(params["l"]), float(params["p_m"]), float(params["c_m"]),
+              float(dt), int(substeps), float(b), float(g), out)
+    return out
+
+
+def rk4_rows_cpu(
+    state: np.ndarray,
+    u: np.ndarray,
+    params: Mapping[str, float],
+    dt: float = CONTROL_DT,
+    substeps: int = 10,
+    b: float = FRICTION,
+    g: float = GRAVITY,
+) -> np.ndarray:
+    """:func:`rk4_rows_torch` on float64 numpy rows, as one compiled loop."""
+    return rk4_trajectory_cpu(state, np.reshape(u, (1, -1)), params, dt, substeps, b, g)[0]
+
+
+class CartPoleDynamics:
+    """The true model of one episode: ``next(states, actions)`` for ``(..., 4)`` float states.
+
+    Holds the simulator's constants (force scale, sub-steps, friction, gravity: the
+    environment's constructor arguments) and the episode's hidden parameters, which
+    :meth:`set_params` changes.  ``backend``: ``cpu`` (the compiled loop; CPU tensors
+    only), ``torch`` (any device) or ``auto`` (``cpu`` for CPU tensors).
+    """
+
+    def __init__(
+        self,
+        force_mag: float = 10.0,
+        substeps: int = 10,
+        friction: float = FRICTION,
+        gravity: float = GRAVITY,
+        dt: float = CONTROL_DT,
+        backend: str = "auto",
+    ) -> None:
+        if backend not in ("auto", "cpu", "torch"):
+            raise ValueError(f"backend must be auto, cpu or torch, got {backend!r}")
+        self.force_mag, self.substeps, self.friction, self.gravity, self.dt = (
+            float(force_mag), int(substeps), float(friction), float(gravity), float(dt))
+        self.backend = backend
+        self.params: dict[str, float] = {"l": 0.6, "p_m": 0.6, "c_m": 0.6}
+
+    def set_params(self, params: Mapping[str, float]) -> None:
+        self.params = {k: float(params[k]) for k in ("l", "p_m", "c_m")}
+
+    def _on_cpu(self, x: torch.Tensor) -> bool:
+        return self.backend == "cpu" or (self.backend == "auto" and x.device.type == "cpu")
+
+    def trajectory(self, state0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``(..., 4)`` start states and ``(H, ..., 1)`` actions -> the ``(H + 1, ..., 4)`` states.
+
+        Integrated in float64 over the whole horizon and returned in ``state0``'s dtype
+        (what the planner scores), ``state0`` first.
+        """
+        shape, H = state0.shape, actions.shape[0]
+        s0 = state0.reshape(-1, 4)
+        u = self.force_mag * actions.reshape(H, -1).clamp(-1.0, 1.0)
+        if self._on_cpu(state0):
+            out = torch.from_numpy(rk4_trajectory_cpu(
+                s0.detach().double().numpy(), u.detach().double().numpy(), self.params,
+                self.dt, self.substeps, self.friction, self.gravity))
+        else:
+            s, steps = s0.double(), []
+            for t in range(H):
+                s = rk4_rows_torch(s, u[t].double(), self.params, self.dt, self.substeps, self.friction, self.gravity)
+                steps.append(s)
+            out = torch.stack(steps)
+        return torch.cat([state0.reshape(1, *shape), out.to(state0.dtype).reshape(H, *shape)])
+
+    def next(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """One step: next states in the input's dtype (actions in [-1, 1] are scaled to forces and clipped)."""
+        return self.trajectory(states, actions.unsqueeze(0))[1]

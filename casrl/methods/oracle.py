@@ -1,0 +1,92 @@
+"""The oracle: the experiment's own planner on the TRUE dynamics of each episode.
+
+A reference, not a learner.  It answers "how much of this episode can the planner do
+at all?", so every learned method's return can be read against the ceiling of its own
+draw: the same CEM/iCEM settings, horizon, constraint (the [-10 deg, 225 deg] window on
+the predicted states, lambda, CVaR), the same planning reward (with the nominal pole
+length, as every method plans with), and the same episode schedule (so at a seed it
+meets the same disturbance draws and initial states as every other method) -- but its
+predictions are the simulator's own RK4 with the episode's hidden parameters, which
+the run loop reveals to it alone (:meth:`Method.reveal`).
+
+It learns nothing and has no pre-training phase.  Its predictions are exact and
+deterministic, so every particle of a candidate is the same trajectory: the planner
+runs one row per candidate (``learned_per = 1``) and counts it for all of them, which
+leaves fractions and CVaR exactly those of the duplicated rollout.
+
+Only the cart-pole has one: a feeding oracle would need a pybullet simulator per
+planner row (docs/results.md, "The ceiling").
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from casrl.buffer import Episode
+from casrl.config import Config
+from casrl.envs.cartpole_dynamics import CartPoleDynamics
+from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv
+from casrl.envs.task import TaskSpec
+from casrl.methods.base import Method
+from casrl.planning.mpc import MPCPlanner
+from casrl.planning.rollout import TrajectoryStep
+
+#: the environment's constructor arguments that change its dynamics; the oracle takes the same values
+DYNAMICS_KWARGS = ("force_mag", "substeps", "friction", "gravity")
+
+
+class OracleSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    backend: Literal["auto", "cpu", "torch"] = Field(
+        "auto", description="true-dynamics kernel: cpu = one compiled loop over rows, torch = any device; auto picks by device"
+    )
+
+
+class Oracle(Method):
+    name = "oracle"
+    pretrains = False
+    envs: ClassVar[tuple[str, ...]] = ("cartpole",)
+    settings_model = OracleSettings
+    checkpointed = ("planner", "dev_gen")
+
+    def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
+        super().__init__(cfg, task, device, seed)
+        settings = OracleSettings.model_validate(cfg.method)
+        self.dynamics = CartPoleDynamics(**dynamics_kwargs(cfg.env.kwargs), backend=settings.backend)
+        self.dev_gen = self.generator if device.type == "cpu" else torch.Generator(device=device).manual_seed(seed)
+        # deterministic rows: one per candidate, whatever the propagation settings say
+        planner_cfg = cfg.planner.model_copy(update={"propagation": "ts_inf"})
+        self.planner = MPCPlanner(task, cfg.cem, planner_cfg, self.dev_gen, 1, device, learned_per=1, prior_per=1)
+        self.step = TrajectoryStep(self.dynamics.trajectory)
+
+    def reveal(self, params: Mapping[str, float]) -> None:
+        self.dynamics.set_params(params)
+
+    def begin_episode(self, phase: str) -> None:
+        self.planner.reset()
+
+    def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
+        action = self.planner.plan(torch.as_tensor(obs), self.step, with_prior=False)
+        return action.cpu().numpy().astype(np.float32)
+
+    def end_episode(self, episode: Episode, phase: str) -> dict[str, float]:
+        return {}
+
+    def prediction_errors(self, episode: Episode) -> tuple[float, float]:
+        return float("nan"), float("nan")  # no learned model to score
+
+
+def dynamics_kwargs(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The environment's dynamics constants: its constructor's defaults, then the run's ``env.kwargs``."""
+    defaults = {
+        name: p.default for name, p in inspect.signature(CartPoleSwingUpEnv.__init__).parameters.items()
+        if name in DYNAMICS_KWARGS
+    }
+    return {**defaults, **{k: v for k, v in env_kwargs.items() if k in DYNAMICS_KWARGS}}
