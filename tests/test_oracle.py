@@ -73,7 +73,7 @@ def test_the_oracle_is_deterministic_and_resumes_exactly():
     spec = RunSpec(env="cartpole", method="oracle", seed=2, preset="smoke", overrides=TINY)
     a, b, store = ListSink(), ListSink(), MemoryCheckpointStore()
     run(spec, a, store)
-    run(spec, b, MemoryCheckpointStore())
+    run(spec, b, MemoryCheckpointStore(), should_stop=lambda: False)  # the workers' path polls a stop check
     assert [r["metrics"]["return"] for r in a.records] == [r["metrics"]["return"] for r in b.records]
     resumed = MemoryCheckpointStore()
     resumed.blobs = {2: store.blobs[2]}

@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from casrl.envs.task import TaskSpec
 from casrl.planning.cem import CEM, CEMConfig, StopCheck, check_stop
 from casrl.planning.objective import augmented_return, cvar, default_lambda
-from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, sample_trajectories
+from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, TrajectoryStep, sample_trajectories
 
 #: the stop check of the block running now (:func:`stop_check`); a plan without its own uses it
 _STOP_CHECK: ContextVar[StopCheck | None] = ContextVar("casrl_planner_stop_check", default=None)
@@ -91,6 +91,8 @@ def _checked_step(step: StepFn, should_stop: StopCheck) -> StepFn:
 
     if isinstance(step, JointStep):
         return JointStep(guard(step.fn), guard(step.first) if step.first is not None else None)
+    if isinstance(step, TrajectoryStep):  # one call per rollout: polled once per CEM iteration
+        return TrajectoryStep(guard(step.trajectory))
     return guard(step)  # type: ignore[return-value]
 
 
