@@ -17,21 +17,34 @@ SQLite may then delete the WAL under it (its writes vanish).  So:
   no pooled connection outlives a session, and every session holds ``FORK_LOCK``, which
   the worker takes around ``fork()``.  At the moment of the fork, the parent has no open
   database handle at all.
+
+A database that is down, restarting or out of disk is an outage, not a failure of the
+job: ``transient()`` says which errors a later try of the same transaction may not hit,
+and ``patiently()`` retries a whole transaction (its fencing check included, so a retry
+can never write for an execution that was superseded meanwhile) with jittered
+exponential backoff for a bounded time (``CASRL_DB_OUTAGE_S``).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from sqlalchemy import Engine, create_engine, event
+import tenacity
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import NullPool
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 _engines: dict[tuple[str, int, bool], Engine] = {}
 _lock = threading.Lock()
@@ -85,7 +98,9 @@ def make_engine(url: str, fork_safe: bool = False) -> Engine:
         )
         _configure_sqlite(engine)
         return engine
-    return create_engine(url, pool_pre_ping=True, **(pool or {"pool_size": 10, "max_overflow": 20}))
+    # a connect that hangs (an unreachable host) would stall a heartbeat or a retry for the OS's TCP timeout
+    return create_engine(url, pool_pre_ping=True, connect_args={"connect_timeout": 10},
+                         **(pool or {"pool_size": 10, "max_overflow": 20}))
 
 
 def get_engine(url: str, fork_safe: bool = False) -> Engine:
@@ -147,6 +162,108 @@ class Database:
     @property
     def dialect(self) -> str:
         return self.engine.dialect.name
+
+    def probe_write(self, min_free_bytes: int = 0) -> None:
+        """Raises unless this database can be written now (``/health``); leaves nothing behind.
+
+        A read proves little: a PostgreSQL in recovery, a read-only SQLite file or a full
+        disk all answer ``SELECT 1``.  So a write transaction is opened, a row is updated
+        and the transaction is rolled back.  SQLite may keep such a write in its page
+        cache and never touch the disk, so for SQLite the free space of the file system
+        holding the file is checked as well: below ``min_free_bytes`` nothing that grows
+        the file (a new experiment, a metric row) can be stored.
+        """
+        with self._guard(), self.engine.connect() as raw:
+            conn = raw.execution_options(sqlite_begin="IMMEDIATE") if self.is_sqlite else raw
+            tx = conn.begin()
+            try:
+                conn.execute(text("UPDATE store_identity SET artifact_url = artifact_url"))
+                if not self.is_sqlite:
+                    conn.execute(text("SELECT pg_current_xact_id()"))  # refused by a read-only server
+            finally:
+                tx.rollback()
+        path = self.engine.url.database
+        if self.is_sqlite and path and path != ":memory:":
+            stat = os.statvfs(Path(path).parent)
+            free = stat.f_bavail * stat.f_frsize
+            if free < min_free_bytes:
+                raise OSError(f"database or disk is full: {free} bytes free on the file system of {Path(path).name}")
+
+
+def transient(exc: BaseException) -> bool:
+    """Whether a later try of the same transaction may succeed.
+
+    ``OperationalError`` covers a server that is down, restarting or refusing
+    connections, a dropped connection, a lock timeout and SQLite's "database or disk is
+    full" and "readonly database"; ``InterfaceError`` a connection closed under us.
+    Integrity and programming errors are not retried: they would fail again.
+    """
+    if isinstance(exc, (OperationalError, InterfaceError)):
+        return True
+    return isinstance(exc, DBAPIError) and bool(exc.connection_invalidated)
+
+
+def describe(exc: BaseException | None) -> str:
+    """``OperationalError: connection refused`` on one line, short enough for a log or a 503."""
+    if exc is None:
+        return "unknown error"
+    first = str(getattr(exc, "orig", None) or exc).strip().splitlines()
+    return f"{type(exc).__name__}: {first[0] if first else ''}"[:300]
+
+
+class _OutageLog:
+    """One warning when an outage starts, then one every ``every_s``: a 5-minute wait is not 300 lines."""
+
+    def __init__(self, what: str, logger: logging.Logger, within_s: float, every_s: float = 15.0) -> None:
+        self.what = what
+        self.log = logger
+        self.within_s = within_s
+        self.every_s = every_s
+        self._last = -1e9
+
+    def __call__(self, state: tenacity.RetryCallState) -> None:
+        now = time.monotonic()
+        if now - self._last < self.every_s:
+            return
+        self._last = now
+        exc = state.outcome.exception() if state.outcome is not None else None
+        waited = state.seconds_since_start or 0.0
+        self.log.warning("%s: %s; retrying for up to %.0fs more (waited %.1fs)", self.what, describe(exc),
+                         max(0.0, self.within_s - waited), waited)
+
+
+def patiently(
+    fn: Callable[[], T],
+    *,
+    within_s: float,
+    what: str,
+    retry_on: Callable[[BaseException], bool] = transient,
+    logger: logging.Logger | None = None,
+    max_wait_s: float = 5.0,
+    give_up: Callable[[], bool] | None = None,
+) -> T:
+    """``fn()``, retried while it raises a ``retry_on`` error, with jittered exponential backoff
+    (0.2 s doubling to ``max_wait_s``), for at most ``within_s`` seconds; then the last error
+    is raised.  ``fn`` must be one whole transaction (or another step that is safe to repeat).
+    ``give_up()``: checked before each wait, ends the retries early (a cancel, a preemption).
+    """
+    logger = logger or log
+    stop: Any = tenacity.stop_after_delay(within_s)
+    if give_up is not None:
+        stop = tenacity.stop_any(stop, lambda _state: give_up())
+    retrying = tenacity.Retrying(
+        retry=tenacity.retry_if_exception(retry_on),
+        stop=stop,
+        wait=tenacity.wait_exponential_jitter(initial=0.2, max=max_wait_s, jitter=0.2),
+        before_sleep=_OutageLog(what, logger, within_s),
+        reraise=True,
+    )
+    started = time.monotonic()
+    result = retrying(fn)
+    tries = int(retrying.statistics.get("attempt_number", 1))
+    if tries > 1:
+        logger.warning("%s: succeeded after %d tries (%.1fs)", what, tries, time.monotonic() - started)
+    return result
 
 
 _MIGRATION_LOCK = 0x6361_7372_6C  # an arbitrary constant: "casrl"

@@ -64,6 +64,16 @@ class Settings(BaseSettings):
     reaper_timeout_s: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is lost")
     reaper_interval_s: float = Field(10.0, gt=0, description="how often each reaper sweeps")
     api_reaper: bool = Field(True, description="run a reaper inside the API process too")
+    db_outage_s: float = Field(
+        300.0, gt=0, description="how long a job waits out a database it cannot reach or write (down, restarting, "
+        "disk full) before it gives up; its heartbeat goes on in Redis meanwhile, so it is not declared lost"
+    )
+    artifact_outage_s: float = Field(
+        300.0, gt=0, description="how long a job waits out an artifact store it cannot write (full, read-only)"
+    )
+    health_min_free_bytes: int = Field(
+        1 << 20, ge=0, description="/health calls a SQLite database unwritable when its filesystem has less free"
+    )
     worker_threads: int | None = Field(None, ge=1, le=256, description="torch threads when a spec sets none")
     preload: bool = Field(True, description="import the library in the worker parent so each fork starts warm")
     runner: str = Field("casrl:run", description="module:function the job calls; the library's run() by default")
