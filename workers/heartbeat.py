@@ -5,6 +5,12 @@ heartbeat lives in the job's database row, where the reapers look.  The
 same thread carries control the other way: it notices a cancel request, or that the
 execution was superseded (declared lost and re-enqueued), and raises the stop flag that
 the run loop polls every control step.
+
+A database outage does not stop the pulse.  The heartbeat keeps trying from memory (the
+latest progress is written with the first beat that lands), logging when the outage
+starts and when it ends, never once per poll; and a second thread (``Pulse``) keeps the
+execution's pulse key alive in Redis, which is what the reaper consults before it calls
+a job with a stale database heartbeat lost.  So a job is lost only when its horse is.
 """
 
 from __future__ import annotations
@@ -14,8 +20,12 @@ import threading
 import time
 from typing import Any
 
+from redis import Redis
+
 from service.core import jobs as transitions
-from service.core.db import Database
+from service.core.db import Database, describe
+from service.core.presence import Beacon
+from service.core.queue import pulse, unpulse
 from workers import signals
 
 log = logging.getLogger(__name__)
@@ -57,6 +67,8 @@ class Heartbeat(threading.Thread):
         self._halt = threading.Event()
         self._progress: dict[str, Any] = {}
         self.beats = 0
+        #: monotonic time the database stopped answering this thread; None while it answers
+        self.outage_since: float | None = None
 
     def on_episode(self, record: dict[str, Any], done: int, total: int) -> None:
         """The library's per-episode callback: remembered here, written with the next beat."""
@@ -89,10 +101,51 @@ class Heartbeat(threading.Thread):
                 else:
                     with self.db.read() as session:
                         self._judge(transitions.peek(session, self.job_id, self.attempt))
-            except Exception:  # a database hiccup: keep beating; the reaper judges by age
-                log.warning("heartbeat for %s failed", self.job_id, exc_info=True)
+            except Exception as exc:  # noqa: BLE001 - an outage: keep trying; the pulse keeps the job ours
+                if self.outage_since is None:
+                    self.outage_since = time.monotonic()
+                    log.warning("heartbeat for %s: the database does not answer (%s); beating from memory "
+                                "until it does, the pulse in Redis keeps this job", self.job_id, describe(exc))
+                continue
+            if self.outage_since is not None:
+                log.warning("heartbeat for %s: the database answers again after %.1fs", self.job_id,
+                            time.monotonic() - self.outage_since)
+                self.outage_since = None
 
     def halt(self) -> None:
         self._halt.set()
         if self.is_alive():
             self.join(timeout=10)
+
+
+class Pulse(Beacon):
+    """The execution's pulse key in Redis, refreshed every ``heartbeat_s`` (``queue.pulse``).
+
+    A thread of its own, so a database call that hangs in the heartbeat thread cannot
+    let it expire.  Its TTL is the reaper's timeout: a horse that dies stops pulsing and
+    its job is declared lost as soon as its database heartbeat is stale too.
+    """
+
+    def __init__(self, redis: Redis, namespace: str, job_id: str, attempt: int, heartbeat_s: float,
+                 ttl_s: float) -> None:
+        ttl = max(ttl_s, 3 * heartbeat_s)
+        super().__init__(lambda: pulse(redis, namespace, job_id, attempt, ttl),
+                         on_halt=lambda: unpulse(redis, namespace, job_id, attempt),
+                         interval_s=heartbeat_s)
+        self.name = f"pulse-{job_id}"
+        self._failing = False
+
+    def _try(self) -> None:
+        """One warning per Redis outage, not one per beat."""
+        from redis.exceptions import RedisError
+
+        try:
+            self.beat()
+        except RedisError as exc:
+            if not self._failing:
+                log.warning("pulse: Redis unreachable (%s); the database heartbeat carries on alone", describe(exc))
+            self._failing = True
+            return
+        if self._failing:
+            log.warning("pulse: Redis answers again")
+        self._failing = False

@@ -14,6 +14,10 @@ collides with the stale entry a dead worker left in RQ's registries.
 Queue names and this module's own keys carry the store's namespace
 (``service.core.identity``): ``casrl-<id>:cpu``.  Two deployments can share a Redis.
 
+A running horse also keeps a pulse key (``<namespace>:pulse:<job_id>``, the attempt,
+expiring after ``reaper_timeout_s``): the reaper's proof that an execution whose database
+heartbeat is stale is really gone, and not merely cut off from its database.
+
 Connections retry with exponential backoff (redis-py's ``Retry``), so a Redis restart
 is a pause, not a crash.  Workers announce themselves with a key that expires
 (``<namespace>:worker:<name>``); ``/health`` counts those, so a SIGKILLed worker stops
@@ -212,6 +216,13 @@ class JobQueue:
             out.append(status is not None and status.decode() in {s.value for s in _ALIVE})
         return out
 
+    def pulsing(self, executions: Sequence[tuple[str, int]]) -> list[bool]:
+        """Whether each execution's horse pulsed within its TTL (raises ``RedisError`` when Redis cannot say)."""
+        if not executions:
+            return []
+        values = self.redis.mget([pulse_key(self.namespace, job_id) for job_id, _ in executions])
+        return [v is not None and v == str(int(attempt)).encode() for v, (_, attempt) in zip(values, executions)]
+
     def worker_count(self) -> int:
         """Live workers of this store, judged by their presence keys (not RQ's registry)."""
         return len(self.live_workers())
@@ -236,6 +247,27 @@ class JobQueue:
 
     def ping(self) -> bool:
         return bool(self.redis.ping())
+
+
+def pulse_key(namespace: str | None, job_id: str) -> str:
+    return namespaced(namespace, f"pulse:{job_id}")
+
+
+def pulse(redis: Redis, namespace: str | None, job_id: str, attempt: int, ttl_s: float) -> None:
+    """The running execution says it is alive, in Redis, whatever state its database is in.
+
+    The reaper declares a job lost only when its database heartbeat is stale *and* this
+    key is gone (or names another attempt): a horse that is alive while only its
+    database is down keeps its job.
+    """
+    redis.set(pulse_key(namespace, job_id), str(int(attempt)), px=max(1, int(ttl_s * 1000)))
+
+
+def unpulse(redis: Redis, namespace: str | None, job_id: str, attempt: int) -> None:
+    """Removes the pulse of this execution (not of a newer one) when the horse is done with the job."""
+    key = pulse_key(namespace, job_id)
+    if redis.get(key) == str(int(attempt)).encode():
+        redis.delete(key)
 
 
 def presence_key(namespace: str | None, worker_name: str) -> str:

@@ -2,9 +2,14 @@
 
 One sweep:
 
-1. a running job whose heartbeat is older than ``reaper_timeout_s`` is lost: it goes
-   back to queued with the next attempt (or fails after ``max_attempts`` losses) and a
-   new execution is enqueued; the next worker resumes it from its last checkpoint;
+1. a running job whose heartbeat is older than ``reaper_timeout_s`` and whose horse no
+   longer pulses in Redis is lost: it goes back to queued with the next attempt (or
+   fails after ``max_attempts`` losses) and a new execution is enqueued; the next worker
+   resumes it from its last checkpoint.  A stale heartbeat alone proves nothing: during
+   a database outage no horse can write one, and the first sweep after the database
+   comes back would otherwise take every running job from its live horse.  "Lost"
+   means the horse is gone: its pulse (``queue.pulse``) expired with it.  When Redis
+   cannot say, nothing is declared lost in that sweep;
 2. a queued job whose RQ entry is gone (Redis flushed or restarted, an enqueue that
    never reached it) is delivered again: Redis is never the only copy of anything.
 
@@ -17,10 +22,13 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass, field
 
+from redis.exceptions import RedisError
+
 from service.core import jobs as transitions
-from service.core.db import Database
+from service.core.db import Database, describe
 from service.core.queue import Delivery, JobQueue
 from service.core.settings import Settings
 
@@ -39,6 +47,17 @@ def reap_once(db: Database, queue: JobQueue, settings: Settings) -> Sweep:
     deliveries: list[Delivery] = []
     with db.read() as session:
         stale = transitions.stale_running(session, settings.reaper_timeout_s)
+    if stale:
+        try:
+            pulsing = queue.pulsing(stale)
+        except RedisError:
+            log.warning("reaper: Redis cannot say whether %d job(s) with a stale heartbeat still run; "
+                        "declaring none lost this sweep", len(stale))
+            pulsing = [True] * len(stale)
+        alive = [job_id for (job_id, _), p in zip(stale, pulsing) if p]
+        if alive:
+            log.info("reaper: %s have a stale heartbeat but their horses pulse: not lost (database outage?)", alive)
+        stale = [s for s, p in zip(stale, pulsing) if not p]
     for job_id, attempt in stale:
         with db.write() as session:
             delivery = transitions.requeue(
@@ -79,12 +98,20 @@ class ReaperThread(threading.Thread):
     def run(self) -> None:
         db = self.db or Database.from_url(self.settings.resolved_database_url)
         queue = self.queue or JobQueue.from_settings(self.settings)
+        failing_since: float | None = None
         while not self._halt.wait(self.settings.reaper_interval_s):
             try:
                 reap_once(db, queue, self.settings)
                 self.sweeps += 1
-            except Exception:  # noqa: BLE001 - a DB or Redis outage: try again next interval
-                log.warning("reaper sweep failed", exc_info=True)
+            except Exception as exc:  # noqa: BLE001 - a DB or Redis outage: try again next interval
+                if failing_since is None:  # once per outage, not once per interval
+                    failing_since = time.monotonic()
+                    log.warning("reaper sweep failed (%s); retrying every %gs", describe(exc),
+                                self.settings.reaper_interval_s, exc_info=True)
+                continue
+            if failing_since is not None:
+                log.warning("reaper sweeps again after %.1fs", time.monotonic() - failing_since)
+                failing_since = None
 
     def halt(self) -> None:
         self._halt.set()
