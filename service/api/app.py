@@ -19,6 +19,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -32,19 +35,45 @@ from service.core.settings import Settings, get_settings
 log = logging.getLogger("casrl.service")
 
 
+def _text(value: str) -> str:
+    """A string UTF-8 can carry: a lone surrogate (``"\\ud800"`` in the request) is echoed as the
+    escape the client sent, instead of failing the whole response with UnicodeEncodeError."""
+    try:
+        value.encode("utf-8")
+        return value
+    except UnicodeEncodeError:
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
 def _finite_json(value: Any) -> Any:
-    """``value`` with every non-finite float as a string: a 422 must be valid JSON.
+    """``value`` as JSON that can be rendered: every non-finite float as a string, every string
+    (keys included) encodable as UTF-8.  An error body must never turn into a 500.
 
     Starlette renders with ``allow_nan=False``, so an error echoing ``input: inf`` used to
-    turn the 422 into a 500 (and break the keep-alive connection it was sent on).
+    turn the 422 into a 500 (and break the keep-alive connection it was sent on); one
+    echoing a lone surrogate (``"name": "\\ud800"``) did the same.
     """
     if isinstance(value, float) and not math.isfinite(value):
         return repr(value)
+    if isinstance(value, str):
+        return _text(value)
     if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
+        return {_text(k) if isinstance(k, str) else k: _finite_json(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_finite_json(v) for v in value]
     return value
+
+
+def _unavailable(dependency: str, exc: BaseException) -> JSONResponse:
+    """503 naming the dependency that failed: the request may succeed once it is back."""
+    from service.core.db import describe
+
+    log.warning("%s unavailable: %s", dependency, describe(exc))
+    return JSONResponse(
+        status_code=503,
+        content=_finite_json({"detail": f"{dependency} unavailable: {describe(exc)}", "dependency": dependency}),
+        headers={"Retry-After": "5"},
+    )
 
 
 def _message(errors: list[dict]) -> str:
@@ -118,7 +147,21 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
     async def _rejected(request: Request, exc: SpecRejected) -> JSONResponse:
         err = exc.error
         detail = [{"loc": ["body", *err.field.split(".")], "msg": err.message, "type": "value_error"}]
-        return JSONResponse(status_code=422, content={"detail": detail, "message": f"{err.field}: {err.message}"})
+        return JSONResponse(status_code=422,
+                            content=_finite_json({"detail": detail, "message": f"{err.field}: {err.message}"}))
+
+    # an outage of a dependency is a 503 that names it, not a plain-text 500
+    for db_error in (OperationalError, InterfaceError):
+        app.add_exception_handler(db_error, lambda request, exc: _unavailable("database", exc))
+
+    @app.exception_handler(DBAPIError)
+    async def _db_error(request: Request, exc: DBAPIError) -> JSONResponse:
+        if exc.connection_invalidated:
+            return _unavailable("database", exc)
+        raise exc
+
+    for redis_error in (RedisConnectionError, RedisTimeoutError):
+        app.add_exception_handler(redis_error, lambda request, exc: _unavailable("redis", exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -130,7 +173,7 @@ def create_app(settings: Settings | None = None, *, reaper: bool | None = None) 
                 if isinstance(route, APIRoute) and route.matches(request.scope)[0] != Match.NONE:
                     methods |= route.methods or set()
             headers["Allow"] = ", ".join(sorted(methods))
-        return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail}, headers=headers)
+        return JSONResponse(status_code=exc.status_code, content=_finite_json({"detail": exc.detail}), headers=headers)
 
     app.include_router(experiments.router)
     app.include_router(jobs.router)
