@@ -64,8 +64,7 @@ def submit(
     if not wait:
         return
     final = wait_for(client, exp["id"], timeout=timeout)
-    jobs = client.jobs(exp["id"])
-    out_console().print(summary_table(jobs))
+    out_console().print(summary_table(client.result(exp["id"], "summary")))
     base = client.http.base_url
     console.print(f"status: {final['progress']['status']}")
     console.print(f"results: {base}/#/experiments/{exp['id']} (dashboard), {base}/experiments/{exp['id']}/summary, "
@@ -104,6 +103,6 @@ def status(
     out.print(f"[bold]{exp['id']}[/bold] {exp['name']}: {p['status']}, {p['fraction']:.0%} done, counts {p['counts']}")
     out.print(jobs_table(jobs))
     if any(j["status"] == "finished" for j in jobs):
-        out.print(summary_table(jobs))
+        out.print(summary_table(client.result(experiment_id, "summary")))
     if p["status"] != "finished":
         out.print(remaining_line(client.result(experiment_id, "cost"), int(client.health().get("workers") or 0)))

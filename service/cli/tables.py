@@ -1,4 +1,4 @@
-"""The CLI's tables: experiments, jobs, and the per-method summary of finished runs."""
+"""The CLI's tables: experiments, jobs, and the per-method summary (``/summary``'s statistics)."""
 
 from __future__ import annotations
 
@@ -6,45 +6,32 @@ from typing import Any
 
 from rich.table import Table
 
-from service.results.aggregate import spread
 from service.results.cost import wall_hours_at_least
+from service.results.summary_table import CELL_KIND, column_headers, method_cells
 
 
-def mean_std(values: list[float | None]) -> str:
-    """``mean ± std`` across seeds (one value: itself; none: ``-``)."""
-    s = spread(values)
-    if s.n == 0 or s.mean is None:
-        return "-"
-    if s.std is None:
-        return f"{s.mean:.3g}"
-    return f"{s.mean:.3g} ± {s.std:.2g}"
+def summary_title(summary: dict[str, Any]) -> str:
+    """What the cells are and over which episodes: the caption ``summary.md`` and the dashboard carry too."""
+    w = f"{100 * summary['window']:g} %"
+    return (f"summary: {CELL_KIND}; return over the last {w} of the planned adaptive episodes, "
+            f"early violations over the first {w}")
 
 
-def summary_table(jobs: list[dict[str, Any]]) -> Table:
-    """Per (env, method): job outcomes and mean ± std across seeds of the run summaries."""
-    table = Table(title="summary (mean ± std across seeds)")
-    for col in ("env", "method", "jobs", "finished", "failed", "adapt return", "adapt violations", "eval return", "eval violations"):
+def summary_table(summary: dict[str, Any]) -> Table:
+    """Per (env, method): job outcomes and ``GET /experiments/{id}/summary``'s statistics.
+
+    The cells are :func:`service.results.summary_table.cell`'s, the same strings as
+    ``summary.md`` and the dashboard, so the terminal never shows a statistic of its own
+    (it used to print mean ± std of each job's whole-phase mean, a third number for the
+    same experiment).
+    """
+    table = Table(title=summary_title(summary))
+    for col in ("env", "method", "jobs", "finished", "failed", *column_headers(summary["window"])):
         table.add_column(col)
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for job in jobs:
-        groups.setdefault((job["env"], job["method"]), []).append(job)
-    for (env, method), items in sorted(groups.items()):
-        summaries = [j.get("summary") or {} for j in items if j["status"] == "finished"]
-
-        def pick(phase: str, key: str) -> list[float | None]:
-            return [s.get(phase, {}).get(key) for s in summaries if isinstance(s.get(phase), dict)]
-
-        table.add_row(
-            env,
-            method,
-            str(len(items)),
-            str(sum(j["status"] == "finished" for j in items)),
-            str(sum(j["status"] == "failed" for j in items)),
-            mean_std(pick("adapt", "return")),
-            mean_std(pick("adapt", "violation_rate")),
-            mean_std(pick("eval", "return")),
-            mean_std(pick("eval", "violation_rate")),
-        )
+    for m in summary["methods"]:
+        status = m.get("status") or {}
+        table.add_row(m["env"], m["method"], str(m["seeds"]), str(status.get("finished", 0)), str(status.get("failed", 0)),
+                      *method_cells(m))
     return table
 
 
