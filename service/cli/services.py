@@ -48,7 +48,7 @@ def worker(
 @app.command()
 def up(
     workers: Annotated[int, typer.Option(min=0, max=64, help="worker processes")] = 1,
-    port: Annotated[int, typer.Option(help="API port")] = 8000,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="API port (checked before anything starts)")] = 8000,
     data_dir: Annotated[Path | None, typer.Option(help="local state (default ./casrl-data)")] = None,
     submit_spec: Annotated[
         Path | None,
@@ -56,6 +56,8 @@ def up(
     ] = None,
 ) -> None:
     """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
+    from service.api.server import effective_host
+    from service.cli.stack import StartError, port_taken
     from service.cli.stack import up as run_stack
 
     configure_logging()
@@ -63,7 +65,20 @@ def up(
     if submit_spec is not None:
         then = lambda api_url: _submit_and_wait(submit_spec, api_url, settings)  # noqa: E731
     settings = settings_from(data_dir=data_dir)
-    raise typer.Exit(run_stack(settings, workers=workers, port=port, then=then))
+    # before anything starts: a taken port would otherwise surface seconds later as 'api exited with 3'
+    host = effective_host(settings)
+    taken = port_taken(host, port)
+    if taken is not None:
+        console.print(f"casrl up: port {port} on {host} is taken ({taken}): another casrl up or server is using it. "
+                      f"Stop that one, or start this stack on a free port: casrl up --port {port + 1}", soft_wrap=True)
+        raise typer.Exit(1)
+    try:
+        code = run_stack(settings, workers=workers, port=port, then=then)
+    except StartError as exc:
+        hint = f"; start on a free port with --port {port + 1}" if "address already in use" in exc.cause.lower() else ""
+        console.print(f"casrl up: {exc}{hint}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from exc
+    raise typer.Exit(code)
 
 
 def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
@@ -79,7 +94,7 @@ def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
     exp_id = exp["id"]
     console.print(f"experiment [bold]{exp_id}[/bold]: {exp['job_count']} jobs")
     final = wait_for(client, exp_id)
-    out_console().print(summary_table(client.jobs(exp_id)))
+    out_console().print(summary_table(client.result(exp_id, "summary")))
     console.print(f"status: {final['progress']['status']}")
     console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
     own = settings.data_dir != Settings().data_dir
