@@ -18,6 +18,11 @@ class ApiError(RuntimeError):
 
 
 class ApiClient:
+    #: seconds a figure may take to render (a study's figures take longer than the 30 s of other requests);
+    #: None sends no per-request timeout: an in-process client (``casrl report --store``) has no network to wait on,
+    #: and Starlette's TestClient warns about every request that names one
+    figure_timeout: float | None = 120.0
+
     def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 30.0) -> None:
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.http = httpx.Client(base_url=base_url.rstrip("/"), headers=headers, timeout=timeout)
@@ -84,7 +89,8 @@ class ApiClient:
 
     def figure(self, experiment_id: str, endpoint: str, fmt: str, **params: Any) -> bytes | str:
         """A figure's bytes, or the server's reason (a str) when it does not exist for this experiment (422)."""
-        response = self.http.get(f"/experiments/{experiment_id}/{endpoint}.{fmt}", params=params, timeout=120)
+        timeout = {} if self.figure_timeout is None else {"timeout": self.figure_timeout}
+        response = self.http.get(f"/experiments/{experiment_id}/{endpoint}.{fmt}", params=params, **timeout)
         if response.status_code == 422:  # e.g. no grid
             return str(response.json().get("detail"))
         if response.status_code >= 400:

@@ -55,8 +55,16 @@ def store_client(database_url: str | None) -> Any:
 
     The app's start-up (which also announces the deployment in Redis) is not run: the
     results routes need only the database, migrated here.
+
+    Starlette's TestClient warns at import that it would rather run on ``httpx2`` than on
+    ``httpx``: a note about the dependency's own transport, which changes nothing in a
+    report, so that one warning (matched by its text) is silenced here, and nothing else.
     """
-    from fastapi.testclient import TestClient
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"Using `httpx` with `starlette\.testclient` is deprecated")
+        from fastapi.testclient import TestClient
 
     from service.api.app import create_app
     from service.cli.client import ApiClient
@@ -66,6 +74,7 @@ def store_client(database_url: str | None) -> Any:
     migrate(Database.from_url(settings.resolved_database_url).engine)
     client = ApiClient.__new__(ApiClient)
     client.http = TestClient(create_app(settings, reaper=False), base_url="http://store")
+    client.figure_timeout = None  # in-process: no network to time out on
     return client
 
 
