@@ -20,6 +20,12 @@ from casrl.sinks import JsonlSink
 
 app = typer.Typer(help="Context-Aware Safe RL", no_args_is_help=True, add_completion=False)
 
+#: ``casrl train``'s torch threads unless ``--threads`` says otherwise.  One thread cannot
+#: oversubscribe: with torch's default (a thread per core) on 2 cores with another job
+#: running, the smoke run took 7 min 17 s, and 14.3 s with one thread (the README's
+#: example spec also gives its jobs one thread each).
+DEFAULT_THREADS = 1
+
 
 @app.callback()
 def _group() -> None:
@@ -36,7 +42,12 @@ def train(
     preset: Annotated[str, typer.Option(help="smoke | paper | study")] = "smoke",
     set_: Annotated[list[str] | None, typer.Option("--set", help="config override key=value (repeatable)")] = None,
     device: Annotated[str, typer.Option(help="cpu | cuda | cuda:N | auto")] = "cpu",
-    threads: Annotated[int | None, typer.Option(help="torch intra-op threads")] = None,
+    threads: Annotated[int, typer.Option(
+        min=1, max=256,
+        help="torch intra-op threads. 1 by default: on a machine whose other cores are busy, torch's own default "
+        "(one thread per core) oversubscribes them and a smoke run takes minutes instead of seconds; "
+        "raise it on an idle machine",
+    )] = DEFAULT_THREADS,
     resume: Annotated[bool, typer.Option(help="resume from the latest checkpoint in OUT")] = True,
 ) -> None:
     """Pretrain, adapt and evaluate one method on one environment."""
