@@ -374,6 +374,15 @@ class SummaryMethodOut(_Open):
     early_violation_rate: SpreadOut
     eval_return: SpreadOut
     eval_violation_rate: SpreadOut
+    normalized_return: SpreadOut | None = Field(
+        None, description="per seed, the mean of return / oracle_return over its feasible evaluation episodes "
+        "(only where the experiment holds oracle jobs)"
+    )
+    normalized_final_return: SpreadOut | None = Field(None, description="the same over the final adaptive window")
+    feasible_eval_return: SpreadOut | None = Field(None, description="the raw return on the feasible evaluation episodes")
+    ceiling: dict[str, dict[str, int]] | None = Field(
+        None, description="per phase: episodes with a feasible ceiling, with an infeasible one (left out), and unpaired"
+    )
 
 
 class ComparisonOut(_Open):
@@ -404,6 +413,7 @@ class SummaryOut(_Open):
     experiment_id: str
     window: float
     definitions: dict[str, str]
+    feasible_min: float | None = Field(None, description="the least oracle return of a feasible episode (null: no oracle jobs)")
     seq: int | None
     methods: list[SummaryMethodOut]
     comparisons: list[ComparisonOut]

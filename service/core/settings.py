@@ -62,6 +62,10 @@ class Settings(BaseSettings):
     heartbeat_s: float = Field(5.0, gt=0, description="how often a running job writes jobs.heartbeat_at")
     control_poll_s: float = Field(1.0, gt=0, description="how often a running job looks for a cancel request")
     reaper_timeout_s: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is lost")
+    feasible_min: float = Field(
+        100.0, ge=0, description="the least oracle return of a feasible episode: below it, returns are not read "
+        "against the ceiling (CASRL_FEASIBLE_MIN; requests may override it with ?feasible_min=)"
+    )
     reaper_interval_s: float = Field(10.0, gt=0, description="how often each reaper sweeps")
     api_reaper: bool = Field(True, description="run a reaper inside the API process too")
     db_outage_s: float = Field(
@@ -80,6 +84,10 @@ class Settings(BaseSettings):
 
     max_jobs_per_experiment: int = Field(10_000, ge=1)
     max_grid_cells: int = Field(400, ge=1)
+    import_max_bytes: int = Field(
+        4 << 30, ge=1, description="what an uploaded export may unpack to, counted while it unpacks (the upload itself is capped at 2 GiB)"
+    )
+    import_max_members: int = Field(50_000, ge=1, description="how many files and folders an uploaded export may hold")
 
     @field_validator("api_keys", "queues", mode="before")
     @classmethod

@@ -23,7 +23,8 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session
@@ -232,3 +233,5 @@ class Snapshot:
     job_index: dict[str, int]
     cell_ids: list[str]
     columns: dict[Key, ColumnView]
+    #: phase -> episode counts of the ceiling columns derived for it (service.results.ceiling)
+    ceiling: dict[str, Any] = field(default_factory=dict)

@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 
 from service.results.aggregate import CI_KIND, band, complete_through, seed_matrix, tolist
 from service.results.cache import MetricCache
+from service.results.ceiling import CEILING_METRICS, FEASIBLE_MIN
 from service.results.jobs import Group, check_phase, job_groups, job_detail, planned_adapt_episodes, read_columns, column_rows, used_jobs
 
 
@@ -20,10 +21,15 @@ def curves(
     env: str | None = None,
     method: str | None = None,
     include: str = "all",
+    feasible_min: float = FEASIBLE_MIN,
 ) -> dict[str, Any]:
-    """Per method, on the common episode axis 0..max: n, mean, std and the 95% t band."""
+    """Per method, on the common episode axis 0..max: n, mean, std and the 95% t band.
+
+    A ceiling metric (``normalized_return``, ``regret``, ...) counts per method the
+    episodes it left out as infeasible or unpaired (``ceiling``)."""
     check_phase(phase)
-    jobs, snap = read_columns(session, cache, experiment_id, [(phase, metric)])
+    jobs, snap = read_columns(session, cache, experiment_id, [(phase, metric)], feasible_min)
+    counts = snap.ceiling.get(phase) if metric in CEILING_METRICS else None
     groups = job_groups(jobs, env, method, include)
     view = snap.columns[(phase, metric)]
     selected = [(g, used_jobs(g, include)) for g in groups]
@@ -37,7 +43,7 @@ def curves(
         b = band(m)
         with_data = sorted({int(r) for r in rows})
         details = [job_detail(j, v.episode[rows == r]) for r, j in enumerate(used)]
-        counts = group.status_counts()
+        status = group.status_counts()
         # its own budget (PCPO's 200 beside 20): figures draw a far longer one as its converged value
         own = max((planned_adapt_episodes(j) for j in group.jobs), default=0) if phase == "adapt" else 0
         methods.append(
@@ -56,11 +62,18 @@ def curves(
                 "seeds_with_data": len(with_data),
                 "complete_through": complete_through(b.n, len(with_data)),
                 "planned_episodes": own or None,
-                "status": counts,
+                "status": status,
                 "jobs": details,
+                **({"ceiling": counts.of([snap.job_index[j.id] for j in used if j.id in snap.job_index])}
+                   if counts is not None else {}),
             }
         )
         notes += _notes(group, details, include)
+        if counts is not None and metric != "oracle_return":
+            c = methods[-1]["ceiling"]
+            if c["infeasible"] or c["unpaired"]:
+                notes.append(f"{group.method}: {metric} leaves out {c['infeasible']} infeasible episode(s) "
+                             f"(oracle return < {feasible_min:g}) and {c['unpaired']} with no oracle episode")
     return {
         "experiment_id": experiment_id,
         "metric": metric,
@@ -69,6 +82,7 @@ def curves(
         "episodes": list(range(width)),
         "planned_episodes": planned,
         "ci": CI_KIND,
+        **({"feasible_min": feasible_min} if counts is not None else {}),
         "seq": snap.seq,
         "methods": methods,
         "notes": notes,

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from service.results.aggregate import band, cell_means, tolist
 from service.results.cache import MetricCache
+from service.results.ceiling import CEILING_METRICS, FEASIBLE_MIN
 from service.results.grid import Grid, grid_for
 from service.results.jobs import ResultError, job_groups, read_columns, column_rows, used_jobs
 
@@ -38,6 +39,7 @@ def heatmap(
     y: str | None = None,
     at: Mapping[str, float] | None = None,
     include: str = "all",
+    feasible_min: float = FEASIBLE_MIN,
 ) -> dict[str, Any]:
     """Per method: the evaluation grid sliced on axes (x, y), the others held at ``at``.
 
@@ -45,7 +47,8 @@ def heatmap(
     cell, with n (seeds) and the number of episodes.  Axes not named in ``at`` are held
     at the grid value nearest their nominal value (reported in ``fixed``).
     """
-    jobs, snap = read_columns(session, cache, experiment_id, [("eval", metric)])
+    jobs, snap = read_columns(session, cache, experiment_id, [("eval", metric)], feasible_min)
+    counts = snap.ceiling.get("eval") if metric in CEILING_METRICS else None
     if env is None:  # one environment per heatmap: its parameters are the axes
         env = next((j.env for j in jobs if method is None or j.method == method), None)
     groups = job_groups(jobs, env, method, include)
@@ -95,6 +98,8 @@ def heatmap(
                 "seeds": len(group.jobs),
                 "seeds_with_data": int(len(set(rows.tolist()))),
                 "status": group.status_counts(),
+                **({"ceiling": counts.of([snap.job_index[j.id] for j in used if j.id in snap.job_index])}
+                   if counts is not None else {}),
             }
         )
         if axes_out is None:
@@ -115,6 +120,7 @@ def heatmap(
         "fixed": fixed_out or {},
         "scale": {"min": min(finite), "max": max(finite)} if finite else {"min": None, "max": None},
         "cell": "per seed: mean over its episodes in the cell; then mean, std and n over seeds",
+        **({"feasible_min": feasible_min} if counts is not None else {}),
         "seq": snap.seq,
         "methods": out_methods,
     }

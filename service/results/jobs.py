@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -23,6 +23,7 @@ from service.core import queries
 from service.core.models import JOB_STATUSES
 from service.core.queries import JobState
 from service.results.cache import ColumnView, MetricCache, Snapshot
+from service.results.ceiling import CEILING_METRICS, FEASIBLE_MIN, derive
 
 INCLUDE = ("all", "finished")
 DEFAULT_WINDOW = 0.1
@@ -115,11 +116,33 @@ def used_jobs(group: Group, include: str) -> list[JobState]:
     return [j for j in group.jobs if include == "all" or j.status == "finished"]
 
 
-def read_columns(session: Session, cache: MetricCache, experiment_id: str, keys: Iterable[tuple[str, str]]) -> tuple[list[JobState], Snapshot]:
-    snap = cache.read(session, experiment_id, keys)
+def read_columns(
+    session: Session,
+    cache: MetricCache,
+    experiment_id: str,
+    keys: Iterable[tuple[str, str]],
+    feasible_min: float = FEASIBLE_MIN,
+) -> tuple[list[JobState], Snapshot]:
+    """The jobs and a consistent snapshot of the ``(phase, metric)`` columns.
+
+    The ceiling metrics (``oracle_return``, ``regret``, ``normalized_return``) are derived
+    here from the phase's ``return`` column (:mod:`service.results.ceiling`); their
+    episode counts land in ``Snapshot.ceiling``.
+    """
+    keys = list(dict.fromkeys(keys))
+    derived = {phase for phase, name in keys if name in CEILING_METRICS}
+    stored = [k for k in keys if k[1] not in CEILING_METRICS] + [(p, "return") for p in sorted(derived)]
+    snap = cache.read(session, experiment_id, stored)
     if snap is None:
         raise NotFound(experiment_id)
-    return queries.job_states(session, experiment_id), snap
+    jobs = queries.job_states(session, experiment_id)
+    if derived:
+        columns, counts = dict(snap.columns), dict(snap.ceiling)
+        for phase in sorted(derived):
+            views, counts[phase] = derive(snap.columns[(phase, "return")], jobs, snap.job_index, phase, feasible_min)
+            columns.update({(phase, name): v for name, v in views.items()})
+        snap = replace(snap, columns=columns, ceiling=counts)
+    return jobs, snap
 
 
 def column_rows(view: ColumnView, snap: Snapshot, jobs: list[JobState]) -> tuple[np.ndarray, ColumnView]:

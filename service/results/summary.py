@@ -29,16 +29,22 @@ from service.results.cache import MetricCache, Snapshot
 from service.results.jobs import (
     DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, planned_adapt_episodes, read_columns, schedule_key, used_jobs,
 )
+from service.results.ceiling import FEASIBLE_MIN, ORACLE_METHOD
 from service.results.significance import paired, welch
 
 
 #: the summary's per-seed statistics, in table order
 SUMMARY_METRICS = ("final_return", "violation_rate", "early_violation_rate", "eval_return", "eval_violation_rate")
+#: per-seed statistics read against the oracle's ceiling (service.results.ceiling): only where an
+#: experiment holds oracle jobs, over the feasible episodes of each seed
+CEILING_SUMMARY_METRICS = ("normalized_return", "normalized_final_return", "feasible_eval_return")
 #: further per-seed statistics the claims use (not in the summary table)
 EXTRA_METRICS = ("early_excess_violation_rate", "violating_episode_fraction", "mse_safe", "mse_unsafe")
 #: the phase whose episodes each statistic is computed from (which schedule must match for seeds to pair)
 METRIC_PHASE = {name: "eval" if name.startswith("eval_") else "adapt" for name in SUMMARY_METRICS + EXTRA_METRICS}
-_SUMMARY_KEYS = [("adapt", "return"), ("adapt", "violation_rate"), ("eval", "return"), ("eval", "violation_rate")]
+METRIC_PHASE.update({"normalized_return": "eval", "normalized_final_return": "adapt", "feasible_eval_return": "eval"})
+_SUMMARY_KEYS = [("adapt", "return"), ("adapt", "violation_rate"), ("eval", "return"), ("eval", "violation_rate"),
+                 ("adapt", "normalized_return"), ("eval", "normalized_return"), ("eval", "feasible_return")]
 _EXTRA_KEYS = [("adapt", "mse_safe"), ("adapt", "mse_unsafe")]
 
 
@@ -52,6 +58,8 @@ class SeedStats:
     early: tuple[int, int]
     final: tuple[int, int]
     values: dict[str, np.ndarray]
+    #: phase -> episodes paired with a feasible / infeasible ceiling, and unpaired (service.results.ceiling)
+    ceiling: dict[str, dict[str, int]] = field(default_factory=dict)
     _schedules: dict[str, set[str]] = field(default_factory=dict, repr=False)  # phase -> schedule keys, computed once
 
     @property
@@ -89,6 +97,7 @@ def seed_stats(
     window: float = DEFAULT_WINDOW,
     include: str = "all",
     extra: bool = False,
+    feasible_min: float = FEASIBLE_MIN,
 ) -> tuple[list[SeedStats], Snapshot, list[JobState]]:
     """Per (env, method) the per-seed values behind the summary (and, with ``extra``, the claims).
 
@@ -97,7 +106,7 @@ def seed_stats(
     """
     if not 0.0 < window <= 1.0:
         raise ResultError(f"window must be in (0, 1], got {window}")
-    jobs, snap = read_columns(session, cache, experiment_id, _SUMMARY_KEYS + (_EXTRA_KEYS if extra else []))
+    jobs, snap = read_columns(session, cache, experiment_id, _SUMMARY_KEYS + (_EXTRA_KEYS if extra else []), feasible_min)
     out = []
     for group in job_groups(jobs, env, None, include):
         used = used_jobs(group, include)
@@ -119,6 +128,13 @@ def seed_stats(
             "eval_return": row_means(e_ret, 0, e_ret.shape[1]),
             "eval_violation_rate": row_means(e_vio, 0, e_vio.shape[1]),
         }
+        n_ret, n_eval, f_eval = (matrix(k) for k in [("adapt", "normalized_return"), ("eval", "normalized_return"),
+                                                     ("eval", "feasible_return")])
+        values["normalized_return"] = row_means(n_eval, 0, n_eval.shape[1])
+        values["normalized_final_return"] = row_means(n_ret, *final)
+        values["feasible_eval_return"] = row_means(f_eval, 0, f_eval.shape[1])
+        codes = [snap.job_index[j.id] for j in used if j.id in snap.job_index]
+        ceiling = {phase: snap.ceiling[phase].of(codes) for phase in ("adapt", "eval")}
         if extra:
             values["early_excess_violation_rate"] = values["early_violation_rate"] - values["violation_rate"]
             violated = np.where(np.isfinite(vio), (vio > 0).astype(float), np.nan)  # NaN > 0 is False, silently
@@ -126,7 +142,7 @@ def seed_stats(
             for _, name in _EXTRA_KEYS:
                 m = matrix(("adapt", name))
                 values[name] = row_means(m, 0, m.shape[1])
-        out.append(SeedStats(group, used, planned, (0, w), final, values))
+        out.append(SeedStats(group, used, planned, (0, w), final, values, ceiling))
     return out, snap, jobs
 
 
@@ -151,10 +167,17 @@ def summary(
     window: float = DEFAULT_WINDOW,
     include: str = "all",
     versus: str | None = None,
+    feasible_min: float = FEASIBLE_MIN,
 ) -> dict[str, Any]:
     """Method x (final return, violation rate, early violation rate, eval return / violations),
-    and every pair of methods compared on each (``versus``: only the pairs with that method, as b)."""
-    stats, snap, _ = seed_stats(session, cache, experiment_id, env, window, include)
+    and every pair of methods compared on each (``versus``: only the pairs with that method, as b).
+
+    Where the experiment holds oracle jobs, also each method's returns read against the
+    ceiling (``normalized_return`` and the others of :data:`CEILING_SUMMARY_METRICS`), with
+    the episodes left out as infeasible counted apart, and those compared too."""
+    stats, snap, jobs = seed_stats(session, cache, experiment_id, env, window, include, feasible_min=feasible_min)
+    has_oracle = any(j.method == ORACLE_METHOD for j in jobs)
+    metrics = SUMMARY_METRICS + (CEILING_SUMMARY_METRICS if has_oracle else ())
     out = []
     for st in stats:
         out.append(
@@ -166,7 +189,8 @@ def summary(
                 "planned_adapt_episodes": st.planned,
                 "early_window": list(st.early),
                 "final_window": list(st.final),
-                **{name: spread(st.seed_values(name)).as_dict() for name in SUMMARY_METRICS},
+                **{name: spread(st.seed_values(name)).as_dict() for name in metrics},
+                **({"ceiling": st.ceiling} if has_oracle else {}),
             }
         )
     if versus is not None and not any(st.group.method == versus for st in stats):
@@ -179,7 +203,7 @@ def summary(
             if versus is not None and b.group.method != versus:
                 continue
             seeds = pairing(a, b)
-            comparisons += [compare(a, b, name, seeds[METRIC_PHASE[name]]) for name in SUMMARY_METRICS]
+            comparisons += [compare(a, b, name, seeds[METRIC_PHASE[name]]) for name in metrics]
     return {
         "experiment_id": experiment_id,
         "window": window,
@@ -191,6 +215,15 @@ def summary(
             "eval_return": "per seed: mean return over its evaluation episodes",
             "eval_violation_rate": "per seed: mean violation rate over its evaluation episodes",
             "spread": "n, mean, std and " + CI_KIND,
+            **({
+                "normalized_return": "per seed: mean over its feasible evaluation episodes of return / oracle_return, "
+                "the oracle's return on the same episode (same env, seed and schedule); an episode is feasible when "
+                f"oracle_return >= {feasible_min:g}",
+                "normalized_final_return": "per seed: the same over the feasible episodes of the final adaptive window",
+                "feasible_eval_return": "per seed: mean raw return over its feasible evaluation episodes",
+                "ceiling": "per phase: episodes paired with a feasible ceiling, with an infeasible one (left out of "
+                "the normalized statistics), and with no oracle episode to pair with",
+            } if has_oracle else {}),
             "comparisons": "a vs b on each statistic: difference mean(a) - mean(b) over per-seed values, "
             "the 95% Welch interval of the difference, Welch's t-test (t, Welch-Satterthwaite df, two-sided p), "
             "n_a and n_b seeds; null where a side has fewer than 2 seeds. "
@@ -199,6 +232,7 @@ def summary(
             "seeds whose jobs finished on both sides (n, mean difference, 95% interval, t, df = n - 1, p); "
             "null where the schedules differ",
         },
+        "feasible_min": feasible_min if has_oracle else None,
         "seq": snap.seq,
         "methods": out,
         "comparisons": comparisons,

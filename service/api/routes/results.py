@@ -44,6 +44,11 @@ IncludeQ = Annotated[
     Query(pattern="^(all|finished)$", description="all: running, failed and cancelled jobs contribute what they wrote"),
 ]
 FigFmt = Annotated[str, Path(pattern="^(png|svg)$")]
+FeasibleQ = Annotated[
+    float | None,
+    Query(ge=0, le=1e9, description="ceiling metrics: the least oracle return of a feasible episode (default: the "
+          "service's CASRL_FEASIBLE_MIN, 100)"),
+]
 ERRORS: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut}, 422: {"model": ErrorOut}}
 
 
@@ -53,6 +58,8 @@ def metric_cache(c: ServiceContext = Depends(ctx)) -> MetricCache:
 
 
 def _run(c: ServiceContext, fn: Callable[..., T], cache: MetricCache, experiment_id: str, **kw: Any) -> T:
+    if "feasible_min" in kw and kw["feasible_min"] is None:
+        kw["feasible_min"] = c.settings.feasible_min
     try:
         with c.db.read() as session:
             return fn(session, cache, experiment_id, **kw)
@@ -81,6 +88,7 @@ def get_curves(
     env: EnvQ = None,
     method: MethodQ = None,
     include: IncludeQ = "all",
+    feasible_min: FeasibleQ = None,
 ) -> dict[str, Any]:
     """Per method on a common episode axis: n (seeds with a value), mean, std and a 95% Student-t band.
 
@@ -88,7 +96,8 @@ def get_curves(
     cancelled) are left out of that episode's statistics; ``n``, ``jobs`` and ``notes``
     report who contributed what.
     """
-    return _run(c, curves, cache, experiment_id, metric=metric, phase=phase, env=env, method=method, include=include)
+    return _run(c, curves, cache, experiment_id, metric=metric, phase=phase, env=env, method=method, include=include,
+                feasible_min=feasible_min)
 
 
 @router.get("/{experiment_id}/curves.{fmt}", responses=ERRORS, response_class=Response)
@@ -101,10 +110,12 @@ def get_curves_figure(
     phase: PhaseQ = "adapt",
     env: EnvQ = None,
     include: IncludeQ = "all",
+    feasible_min: FeasibleQ = None,
 ) -> Response:
     """Curves with 95% bands, one panel per metric and one line per method (PNG or SVG)."""
     names = [m for m in metric.split(",") if m][:6]
-    panels = [_run(c, curves, cache, experiment_id, metric=m, phase=phase, env=env, include=include) for m in names]
+    panels = [_run(c, curves, cache, experiment_id, metric=m, phase=phase, env=env, include=include,
+                   feasible_min=feasible_min) for m in names]
     return _figure(figures.curves_figure(panels, fmt), fmt, f"{experiment_id}-curves")
 
 
@@ -136,9 +147,11 @@ def get_heatmap(
     y: AxisQ = None,
     at: AtQ = None,
     include: IncludeQ = "all",
+    feasible_min: FeasibleQ = None,
 ) -> dict[str, Any]:
     """The evaluation grid on axes (x, y), other parameters held at ``at``: per method and cell, mean over seeds and counts."""
-    return _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include)
+    return _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include,
+                    feasible_min=feasible_min)
 
 
 @router.get("/{experiment_id}/heatmap.{fmt}", responses=ERRORS, response_class=Response)
@@ -154,9 +167,11 @@ def get_heatmap_figure(
     y: AxisQ = None,
     at: AtQ = None,
     include: IncludeQ = "all",
+    feasible_min: FeasibleQ = None,
 ) -> Response:
     """Heatmaps side by side per method on one shared colour scale (PNG or SVG)."""
-    payload = _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include)
+    payload = _heatmap(c, cache, experiment_id, metric=metric, method=method, env=env, x=x, y=y, at=at, include=include,
+                       feasible_min=feasible_min)
     return _figure(figures.heatmap_figure(payload, fmt), fmt, f"{experiment_id}-heatmap")
 
 
@@ -207,11 +222,13 @@ def get_summary(
     window: WindowQ = DEFAULT_WINDOW,
     include: IncludeQ = "all",
     versus: Annotated[str | None, Query(pattern=_NAME, description="compare only against this method (as b)")] = None,
+    feasible_min: FeasibleQ = None,
 ) -> dict[str, Any]:
     """Method x (final return, violation rate, early violation rate, eval return and violations), each with n, mean, std, 95% CI;
     and ``comparisons``: every pair of methods on each statistic, difference a - b, its 95% Welch interval, p and n,
     and (``paired``) the paired t-test by seed where both ran the same episode schedule."""
-    return _run(c, summary, cache, experiment_id, env=env, window=window, include=include, versus=versus)
+    return _run(c, summary, cache, experiment_id, env=env, window=window, include=include, versus=versus,
+                feasible_min=feasible_min)
 
 
 @router.get("/{experiment_id}/summary.md", responses=ERRORS, response_class=Response)
@@ -337,7 +354,7 @@ async def import_archive(experiment_id: ExpId, request: Request, c: ServiceConte
 
         def load() -> dict[str, Any]:
             (work / "export").mkdir()
-            transfer.unpack(work / "upload.tar.gz", work / "export")
+            transfer.unpack(work / "upload.tar.gz", work / "export", c.settings.import_max_bytes, c.settings.import_max_members)
             named = transfer.read_manifest(work / "export")["experiment"]["id"]
             if named != experiment_id:
                 raise transfer.ExportError(f"the archive holds experiment {named}, not {experiment_id}")
