@@ -23,6 +23,12 @@ REPORT_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
     ("heatmap-violation_rate", "heatmap", {"metric": "violation_rate"}),
     ("model-error", "model-error", {}),
 )
+#: the figures of returns read against the oracle's ceiling, only for an experiment that holds oracle jobs
+CEILING_FIGURES: tuple[tuple[str, str, dict[str, str]], ...] = (
+    ("curves-normalized", "curves", {"metric": "normalized_return,regret", "phase": "adapt"}),
+    ("heatmap-normalized_return", "heatmap", {"metric": "normalized_return"}),
+    ("heatmap-oracle_return", "heatmap", {"metric": "oracle_return", "method": "oracle"}),
+)
 #: (file stem, endpoint) of every JSON answer a report holds
 REPORT_JSON = (
     ("summary", "summary"), ("curves", "curves"), ("model-error", "model-error"), ("claims", "claims"), ("cost", "cost"),
@@ -112,15 +118,18 @@ def save_report(client: Any, experiment_id: str, out: Path, formats: list[str], 
     out.mkdir(parents=True, exist_ok=True)
     client.experiment(experiment_id)  # a clear 404 before anything is written
     written: list[Path] = []
+    answers = {}
     for name, endpoint in REPORT_JSON:
         path = out / f"{name}.json"
-        path.write_text(json.dumps(client.result(experiment_id, endpoint, include=include), indent=2))
+        answers[name] = client.result(experiment_id, endpoint, include=include)
+        path.write_text(json.dumps(answers[name], indent=2))
         written.append(path)
+    figures = REPORT_FIGURES + (CEILING_FIGURES if answers["summary"].get("feasible_min") is not None else ())
     for name in ("claims.md", "summary.md"):
         path = out / name
         path.write_text(client.result_text(experiment_id, name, include=include))
         written.append(path)
-    for stem, endpoint, query in REPORT_FIGURES:
+    for stem, endpoint, query in figures:
         for fmt in formats:
             figure = client.figure(experiment_id, endpoint, fmt, include=include, **query)
             if isinstance(figure, str):  # e.g. no grid: that figure does not exist for this experiment

@@ -19,6 +19,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from service.results.ceiling import ORACLE_METHOD
 from service.results.palette import color
 
 FORMATS = {"png": "image/png", "svg": "image/svg+xml"}
@@ -29,6 +30,10 @@ LABELS = {
     "mse_safe": "one-step MSE (safe)",
     "mse_unsafe": "one-step MSE (unsafe)",
     "planning_ms": "planning time per step (ms)",
+    "normalized_return": "return / oracle return (feasible episodes)",
+    "regret": "oracle return - return (feasible episodes)",
+    "oracle_return": "oracle return (the ceiling)",
+    "feasible_return": "return (feasible episodes)",
 }
 _STYLE = {
     "font.size": 9,
@@ -158,6 +163,9 @@ def curves_figure(panels: list[dict[str, Any]], fmt: str = "png", title: str | N
             for m, mean in plan.curves:
                 c = color(m["method"])
                 x = np.array(m["episodes"], dtype=float)
+                if m["method"] == ORACLE_METHOD:  # the ceiling: a dashed line, its spread is the draws' difficulty
+                    ax.plot(x, mean, color=c, lw=1.4, ls="--", label=f"{m['label']}: the ceiling (n={max(m['n'], default=0)})")
+                    continue
                 ax.plot(x, mean, color=c, lw=1.6, label=f"{m['label']} (n={max(m['n'], default=0)})")
                 lo, hi = _arr(m["ci_low"]), _arr(m["ci_high"])
                 ok = np.isfinite(lo) & np.isfinite(hi)
