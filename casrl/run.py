@@ -82,6 +82,7 @@ def run_episode(
 ) -> dict[str, Any]:
     start = time.perf_counter()
     obs, _ = env.reset(seed=plan.env_seed, options={"params": plan.params})
+    method.reveal(plan.params)
     method.begin_episode(plan.phase)
     obs_l, act_l, next_l, unsafe_l = [], [], [], []
     total_reward, plan_s = 0.0, 0.0
@@ -144,6 +145,8 @@ def _serialize(state: dict[str, Any]) -> bytes:
 def resolve_config(spec: RunSpec) -> Config:
     """The full configuration of a run; raises ValueError/ValidationError on any bad key."""
     cls = method_class(spec.method)
+    if cls.envs is not None and spec.env not in cls.envs:
+        raise ValueError(f"method {spec.method!r} runs on {list(cls.envs)} only, not {spec.env!r}")
     cfg = build_config(spec.env, spec.preset, cls.preset, spec.overrides, spec.episodes)
     cls.validate_config(cfg)
     return cfg
