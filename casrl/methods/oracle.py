@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from casrl.buffer import Episode
 from casrl.config import Config
 from casrl.envs.cartpole_dynamics import CartPoleDynamics
-from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv
+from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv, CartPoleTask
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import Method
 from casrl.planning.mpc import MPCPlanner
@@ -47,6 +47,10 @@ class OracleSettings(BaseModel):
     backend: Literal["auto", "cpu", "torch"] = Field(
         "auto", description="true-dynamics kernel: cpu = one compiled loop over rows, torch = any device; auto picks by device"
     )
+    true_reward: bool = Field(
+        False, description="plan with the episode's true pole length in the reward too (every method, the oracle included, "
+        "plans with the nominal 0.6 by default); a diagnostic of how much of the ceiling the nominal reward costs"
+    )
 
 
 class Oracle(Method):
@@ -58,7 +62,7 @@ class Oracle(Method):
 
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
-        settings = OracleSettings.model_validate(cfg.method)
+        settings = self.settings = OracleSettings.model_validate(cfg.method)
         self.dynamics = CartPoleDynamics(**dynamics_kwargs(cfg.env.kwargs), backend=settings.backend)
         self.dev_gen = self.generator if device.type == "cpu" else torch.Generator(device=device).manual_seed(seed)
         # deterministic rows: one per candidate, whatever the propagation settings say
@@ -68,6 +72,8 @@ class Oracle(Method):
 
     def reveal(self, params: Mapping[str, float]) -> None:
         self.dynamics.set_params(params)
+        if self.settings.true_reward:
+            self.planner.task = CartPoleTask(self.task.episode_steps, nominal_length=float(params["l"]))
 
     def begin_episode(self, phase: str) -> None:
         self.planner.reset()
