@@ -4,11 +4,18 @@ One pydantic tree with ``extra="forbid"`` everywhere, so a typo in ``--set`` or 
 service spec fails loudly with the offending key instead of being silently ignored.
 Presets are plain nested dicts merged in order: defaults < preset < env preset <
 method preset < user overrides.
+
+The tree alone cannot see what depends on the environment: ``env.kwargs`` go to the
+environment's constructor and ``eval.grid_*`` name its disturbance parameters.
+:func:`build_config` checks both against the environment the run names (through the
+registry), so a misspelt constructor argument or grid axis is refused when the run is
+configured, by the library's CLI and the service alike, not when its job starts.
 """
 
 from __future__ import annotations
 
 import copy
+import inspect
 from typing import Any, ClassVar, Literal
 
 import yaml
@@ -268,4 +275,70 @@ def build_config(
     data = deep_merge(data, dotted_to_nested(overrides or {}))
     if episodes is not None:
         data["adapt_episodes"] = episodes
-    return Config.model_validate(data)
+    cfg = Config.model_validate(data)
+    check_for_env(env, cfg)
+    return cfg
+
+
+class ConfigKeyError(ValueError):
+    """A configuration value the tree accepts but the run's environment does not.
+
+    ``key`` is the dotted config path at fault (``env.kwargs``, ``eval.grid_axes``), so a
+    caller (the service) can point at the field that set it.
+    """
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"{key}: {message}")
+        self.key = key
+        self.message = message
+
+
+#: constructor arguments with a config key of their own (``make_env`` passes them itself)
+_OWN_KEYS = {"episode_steps": "env.episode_steps"}
+
+
+def check_for_env(env: str, cfg: Config) -> None:
+    """Refuses ``env.kwargs`` the environment's constructor does not take and grid axes it does not have.
+
+    Unknown environment names are left to the caller (``RunSpec`` refuses them).  Only
+    names are checked: a value's range is the constructor's to judge.
+    """
+    from casrl.registry import available_envs, disturbance_space, env_entry, resolve
+
+    if env not in available_envs():
+        return
+    kwargs = cfg.env.kwargs
+    if kwargs:
+        own = sorted(k for k in kwargs if k in _OWN_KEYS)
+        if own:
+            raise ConfigKeyError("env.kwargs", f"{own} are set by {[_OWN_KEYS[k] for k in own]}, not env.kwargs")
+        params = inspect.signature(resolve(env_entry(env).env_class)).parameters
+        takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+        accepted = sorted(
+            name for name, p in params.items()
+            if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY) and name not in _OWN_KEYS
+        )
+        unknown = sorted(k for k in kwargs if k not in accepted)
+        if unknown and not takes_any:
+            raise ConfigKeyError("env.kwargs", f"{env!r} takes no argument(s) {unknown}; it takes {accepted}")
+    ev = cfg.eval
+    if ev.mode == "grid":
+        _check_grid(env, disturbance_space(env), ev)
+
+
+def _check_grid(env: str, space: Any, ev: EvalConfig) -> None:
+    """The grid's axes and sizes against the environment's disturbance space, keyed by the field at fault."""
+    names = list(space.names)
+    if ev.grid_axes is not None:
+        unknown = [a for a in ev.grid_axes if a not in names]
+        if unknown:
+            raise ConfigKeyError("eval.grid_axes", f"{env!r} has no disturbance parameter(s) {unknown}; it has {names}")
+    if isinstance(ev.grid_size, dict):
+        unknown = [a for a in ev.grid_size if a not in names]
+        if unknown:
+            raise ConfigKeyError("eval.grid_size", f"{env!r} has no disturbance parameter(s) {unknown}; it has {names}")
+    try:
+        # the space's own rules (empty, duplicate or disagreeing axes, sizes below 1), as the schedule applies them
+        space._resolve_sizes(ev.grid_size, ev.grid_axes)
+    except ValueError as exc:
+        raise ConfigKeyError("eval.grid_axes" if ev.grid_axes is not None else "eval.grid_size", str(exc)) from exc

@@ -15,6 +15,20 @@ it refuses could never run; it counts:
 * the CEM samples (population x horizon x action dimension, per iteration);
 * the ensemble's weights with their gradients and Adam moments (members x layers);
 * the replay of every step of the run (episodes x steps x transition width).
+
+A second bound is on time, not memory: the planner's work per horizon step.  A cancel
+(or a preemption) is noticed by the planner between horizon steps (``casrl.planning.mpc``),
+so one horizon step is the longest stretch a stop may have to wait for; a spec whose
+step would take seconds is refused, so a cancel lands within a second or two at any
+accepted size.  ``cem.population: 1000000`` on the smoke cart-pole was accepted before
+(it fits in memory) and one control step took minutes: one horizon step there is about
+4 million rows through h and g, several seconds on a core.  The work is estimated as
+rows (population x particles) x (the multiply-adds of h's and g's layers and g's
+attention per row, plus a per-row cost of the elementwise operations), and the default
+budget (``CASRL_PLANNER_STEP_WORK``, multiply-add equivalents) is what one shared CPU
+core did in about half a second when measured (smoke and paper cart-pole planners, one
+thread, the host busy).  It admits the paper's planner (500 x 20) on both environments
+with room to spare; a deployment whose workers plan on a GPU may raise it.
 """
 
 from __future__ import annotations
@@ -24,6 +38,14 @@ from dataclasses import dataclass
 from typing import Any
 
 F32 = 4
+
+
+#: multiply-add equivalents one horizon step of the planner may take (``CASRL_PLANNER_STEP_WORK``): about
+#: half a second on one busy CPU core, measured at 2-9 multiply-add equivalents per ns with the row cost below
+PLANNER_STEP_WORK = 1_000_000_000
+#: a planner row's elementwise work per horizon step (activations, normalisation, noise, state update),
+#: in multiply-add equivalents: the per-row time not explained by the layers' multiply-adds when measured
+ROW_OVERHEAD = 10_000
 
 
 def physical_memory() -> int:
@@ -42,6 +64,16 @@ def job_memory_budget() -> int:
         except ValueError:
             pass
     return physical_memory()
+
+
+def planner_step_budget() -> int:
+    raw = os.environ.get("CASRL_PLANNER_STEP_WORK")
+    if raw:
+        try:
+            return max(1, int(float(raw)))
+        except ValueError:
+            pass
+    return PLANNER_STEP_WORK
 
 
 @dataclass(frozen=True)
@@ -110,6 +142,27 @@ def estimate(cfg: Any, obs_dim: int, act_dim: int, episodes: int) -> Estimate:
     return Estimate(sum(parts.values()), parts)
 
 
+def _macs(layers: list[int]) -> int:
+    return sum(a * b for a, b in zip(layers, layers[1:]))
+
+
+def planner_step_work(cfg: Any, obs_dim: int, act_dim: int) -> int:
+    """Multiply-add equivalents of one horizon step over every planner row (see the module docstring).
+
+    Counts h and g for every method (PETS runs h alone, so this over-counts it: a bound,
+    not a forecast); g attends over at most one episode of context.
+    """
+    rows = _get(cfg, "cem.population") * _get(cfg, "planner.particles")
+    steps = _get(cfg, "env.episode_steps", 200) or 200
+    context = min(_get(cfg, "planner.context_size", 0), steps)
+    det, latent = _get(cfg, "anp.det_dim", 8), _get(cfg, "anp.latent_dim", 8)
+    dim = obs_dim + act_dim
+    h = _macs([dim, *_widths(getattr(getattr(cfg, "ensemble", None), "hidden", [1])), 2 * obs_dim])
+    g = _macs([det + latent + dim, *_widths(getattr(getattr(cfg, "anp", None), "hidden", [1])), 2 * obs_dim])
+    attention = dim * det + 2 * context * det
+    return rows * (h + g + attention + ROW_OVERHEAD)
+
+
 def _fmt(n: int) -> str:
     for unit, size in (("TiB", 1 << 40), ("GiB", 1 << 30), ("MiB", 1 << 20)):
         if n >= size:
@@ -125,12 +178,20 @@ def check(cfg: Any, reference: Any, obs_dim: int, act_dim: int, episodes: int, b
     """
     budget = budget or job_memory_budget()
     est = estimate(cfg, obs_dim, act_dim, episodes)
-    if est.total <= budget:
-        return None
     ratios = {p: _get(cfg, p) / max(1, _get(reference, p)) for p in SIZE_SETTINGS}
-    worst = max(ratios, key=lambda p: ratios[p])
-    biggest = max(est.parts, key=lambda k: est.parts[k])
-    return (
-        f"{worst}={_get(cfg, worst)}: this job needs at least {_fmt(est.total)} ({biggest}: {_fmt(est.parts[biggest])}), "
-        f"over the {_fmt(budget)} one job may use (CASRL_JOB_MEMORY_BYTES)"
-    )
+    if est.total > budget:
+        worst = max(ratios, key=lambda p: ratios[p])
+        biggest = max(est.parts, key=lambda k: est.parts[k])
+        return (
+            f"{worst}={_get(cfg, worst)}: this job needs at least {_fmt(est.total)} ({biggest}: {_fmt(est.parts[biggest])}), "
+            f"over the {_fmt(budget)} one job may use (CASRL_JOB_MEMORY_BYTES)"
+        )
+    work, allowed = planner_step_work(cfg, obs_dim, act_dim), planner_step_budget()
+    if work > allowed:
+        step_settings = ("cem.population", "planner.particles", "planner.context_size")
+        worst = max(step_settings, key=lambda p: ratios[p])
+        return (
+            f"{worst}={_get(cfg, worst)}: one horizon step of the planner would take about {work:.2g} multiply-adds, "
+            f"over the {allowed:.2g} that keep a cancel within a second or two (CASRL_PLANNER_STEP_WORK)"
+        )
+    return None

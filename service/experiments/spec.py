@@ -3,6 +3,11 @@
 Everything is checked before a single job exists: unknown names, bad override keys
 (the library's config tree forbids extras, so it is asked to build each job's config),
 job counts and grid sizes.  A spec that passes here produces jobs that can start.
+
+Text is checked too: a NUL character or a lone surrogate in the name or anywhere in the
+overrides is refused, because neither can be stored (PostgreSQL's text and JSONB hold no
+NUL, and a lone surrogate has no UTF-8 encoding), so such a spec would otherwise fail
+when its rows are written, as a 500.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
-from casrl.config import EvalConfig, PresetName
+from casrl.config import ConfigKeyError, EvalConfig, PresetName
 from casrl.spec import RunSpec
 
 MAX_JOBS = 10_000
@@ -75,6 +80,43 @@ def non_finite_path(value: Any, path: str = "") -> str | None:
     return None
 
 
+def _unstorable(text: str) -> str | None:
+    """Why ``text`` cannot be stored (a NUL, a lone surrogate), or None."""
+    if "\x00" in text:
+        return "contains a NUL character (\\u0000), which cannot be stored"
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return "contains a lone surrogate (e.g. \\ud800), which is not valid Unicode text"
+    return None
+
+
+def unstorable_text_path(value: Any, path: str = "") -> tuple[str, str] | None:
+    """``(path, reason)`` of the first string (value or mapping key) inside ``value`` that cannot be stored."""
+    if isinstance(value, str):
+        reason = _unstorable(value)
+        return (path or "value", reason) if reason else None
+    if isinstance(value, dict):
+        for k, v in value.items():
+            here = f"{path}.{k}" if path else str(k)
+            if isinstance(k, str) and (reason := _unstorable(k)):
+                return (f"{path} key {k!r}" if path else f"key {k!r}", reason)
+            if found := unstorable_text_path(v, here):
+                return found
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            if found := unstorable_text_path(v, f"{path}.{i}" if path else str(i)):
+                return found
+    return None
+
+
+def _check_text(value: str) -> str:
+    reason = _unstorable(value)
+    if reason:
+        raise ValueError(reason)
+    return value
+
+
 def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
     if len(value) > 200:
         raise ValueError("at most 200 override keys")
@@ -84,6 +126,9 @@ def _check_overrides(value: dict[str, Any]) -> dict[str, Any]:
     bad = non_finite_path(value)
     if bad:
         raise ValueError(f"{bad}: NaN and infinity are not accepted")
+    text = unstorable_text_path(value)
+    if text:
+        raise ValueError(f"{text[0]}: {text[1]}")
     if len(json.dumps(value, default=str)) > 20_000:
         raise ValueError("overrides too large (over 20,000 characters as JSON)")
     return value
@@ -172,6 +217,11 @@ class ExperimentSpec(BaseModel):
     grid: EvalGrid | None = None
     resources: Resources = Field(default_factory=Resources)
     priority: Literal["low", "normal", "high"] = "normal"
+
+    @field_validator("name")
+    @classmethod
+    def _storable_name(cls, v: str) -> str:
+        return _check_text(v)
 
     @field_validator("env")
     @classmethod
@@ -314,6 +364,8 @@ class ExperimentSpec(BaseModel):
                 for field, overrides in layers:
                     try:
                         cfg = _build_config(env, method.name, self.preset, overrides, self.episodes)
+                    except ConfigKeyError as exc:  # a value the environment refuses: name the key
+                        raise SpecError(_key_field(field, exc.key), exc.message) from exc
                     except ValueError as exc:  # pydantic.ValidationError is a ValueError
                         raise SpecError(field, _short(exc)) from exc
                 self._check_size(env, i, method, cfg)
@@ -383,6 +435,21 @@ class SpecError(ValueError):
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
+
+
+#: the grid's config keys by the spec's own field names
+_GRID_FIELDS = {"eval.grid_axes": "grid.axes", "eval.grid_size": "grid.size"}
+
+
+def _key_field(layer: str, key: str) -> str:
+    """The spec field to blame for config ``key`` failing at ``layer`` of :meth:`ExperimentSpec.check_configs`.
+
+    The grid layer's eval keys are the grid's own fields (``grid.axes``); an override
+    layer's are ``<layer>.<key>`` (``overrides.env.kwargs``, ``methods.0.overrides.env.kwargs``).
+    """
+    if layer == "grid":
+        return _GRID_FIELDS.get(key, layer)
+    return f"{layer}.{key}"
 
 
 def _short(exc: Exception) -> str:
