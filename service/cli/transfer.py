@@ -62,7 +62,7 @@ def import_cmd(
     console.print(
         f"imported {result.experiment_id} ({'new' if result.created else 'already here'}): {result.jobs_added} jobs added, "
         f"{result.jobs_updated} updated, {result.metric_rows_added} metric rows, {result.episode_rows_added} episodes, "
-        f"{result.checkpoints_added} checkpoints"
+        f"{result.checkpoints_added} checkpoints" + (f" ({len(result.checkpoints_refused)} refused)" if result.checkpoints_refused else "")
     )
     for note in result.notes:
         console.print(f"[yellow]note:[/yellow] {note}")

@@ -7,6 +7,7 @@ no user-supplied string can walk out of the artifact root.
 
 from __future__ import annotations
 
+import logging
 import os
 import posixpath
 import re
@@ -14,6 +15,8 @@ import uuid
 from typing import Any
 
 from fsspec.core import url_to_fs
+
+log = logging.getLogger(__name__)
 
 _SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
@@ -53,13 +56,32 @@ class ArtifactStore:
         if self._local:
             self.fs.makedirs(parent, exist_ok=True)
         tmp = posixpath.join(parent, f".tmp-{uuid.uuid4().hex}")
-        with self.fs.open(tmp, "wb") as fh:
-            fh.write(data)
-            if self._local:
-                fh.flush()
-                os.fsync(fh.fileno())
-        # local: an atomic rename; S3: a server-side copy (the object appears whole or not at all)
-        self.fs.mv(tmp, final)
+        moved = False
+        try:
+            with self.fs.open(tmp, "wb") as fh:
+                fh.write(data)
+                if self._local:
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            # local: an atomic rename; S3: a server-side copy (the object appears whole or not at all)
+            self.fs.mv(tmp, final)
+            moved = True
+        finally:
+            if not moved:  # a failed write (a full disk) must not leave its partial file to keep the disk full
+                self._remove_quietly(tmp)
+        return final
+
+    def _remove_quietly(self, path: str) -> None:
+        try:
+            if self.fs.exists(path):
+                self.fs.rm(path)
+        except OSError:
+            log.warning("could not remove the temporary file %s", path, exc_info=True)
+
+    def move(self, source: tuple[str, ...], target: tuple[str, ...]) -> str:
+        """Renames an artifact (local: atomic; S3: copy, then delete); returns the new path."""
+        final = self.path(*target)
+        self.fs.mv(self.path(*source), final)
         return final
 
     def get_bytes(self, parts: tuple[str, ...]) -> bytes:

@@ -23,6 +23,20 @@ importing a later export of the same experiment adds only what is new.  A job th
 queued or running when it was exported has no execution in the new store: it is
 imported as cancelled, and submitting the spec again (or ``POST /jobs/{id}/retry``)
 resumes it from its checkpoint.
+
+An export is input from elsewhere, so an import trusts nothing in it:
+
+* an uploaded archive is unpacked under caps on its total size and member count
+  (``CASRL_IMPORT_MAX_BYTES``, ``CASRL_IMPORT_MAX_MEMBERS``), counted while it streams,
+  plain files and folders only; past a cap it stops and removes what it wrote;
+* the manifest may list only the files an export holds, as paths inside its folder (no
+  ``..``, no absolute path, no link), and no message says whether a path outside exists;
+* the experiment's spec and every job's RunSpec and configuration pass the very checks
+  ``POST /experiments`` applies (``ExperimentSpec``, ``check_configs``), a 422 naming the
+  field otherwise;
+* a checkpoint is imported only if the library reads it (``casrl.checkpoint.decode_state``:
+  its checksum, and tensors and plain data only, never unpickled code); one it refuses is
+  left out, named in the result's notes.
 """
 
 from __future__ import annotations
@@ -32,6 +46,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 from collections import defaultdict
 from collections.abc import Iterator
@@ -40,10 +55,13 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from zlib import error as zlib_error
+
 import yaml
 from sqlalchemy import Table, insert, select, update
 from sqlalchemy.orm import Session
 
+from casrl.checkpoint import CorruptCheckpoint, decode_state, unseal
 from casrl.run import PHASES
 from service.core import jobs as transitions
 from service.core.artifacts import ArtifactStore, safe_component
@@ -73,12 +91,29 @@ class ExportError(ValueError):
     """A folder that is not a complete, unaltered export, or one that clashes with the store."""
 
 
+class ArchiveTooLarge(ExportError):
+    """An archive that unpacks to more bytes or members than this service accepts."""
+
+    written: int = 0
+
+
+#: every file an export may list in its manifest (relative to its folder)
+_EXPORT_FILE = re.compile(
+    r"^(spec\.yaml|jobs\.json|metrics\.csv|episodes\.csv|checkpoints/[A-Za-z0-9][A-Za-z0-9_.-]{0,127}/ckpt-[0-9]{6,}\.pt)$"
+)
+#: the files every export holds
+_REQUIRED = ("spec.yaml", "jobs.json", "metrics.csv", "episodes.csv")
+
+
 # ----------------------------------------------------------------------------- files
 def _atomic_write(path: Path, data: bytes) -> str:
     """Write via a temporary name and a rename; returns the SHA-256 of ``data``."""
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # only still there when the write or the rename failed
     return hashlib.sha256(data).hexdigest()
 
 
@@ -86,12 +121,15 @@ def _stream_to(path: Path, chunks: Iterator[bytes]) -> tuple[str, int]:
     """Stream ``chunks`` into ``path`` atomically; returns (SHA-256, data lines after the header)."""
     tmp = path.with_name(f".{path.name}.tmp")
     digest, lines = hashlib.sha256(), 0
-    with tmp.open("wb") as fh:
-        for chunk in chunks:
-            fh.write(chunk)
-            digest.update(chunk)
-            lines += chunk.count(b"\n")
-    os.replace(tmp, path)
+    try:
+        with tmp.open("wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+                digest.update(chunk)
+                lines += chunk.count(b"\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # only still there when the write or the rename failed
     return digest.hexdigest(), max(0, lines - 1)
 
 
@@ -165,6 +203,19 @@ def _checkpoint_store(job: Job, artifacts: ArtifactStore) -> Any:
     return FsspecCheckpointStore(artifacts, job.id)
 
 
+def _newest_intact(store: Any) -> tuple[int, bytes] | None:
+    """The newest checkpoint whose checksum verifies: a torn one is not shipped to another machine."""
+    from casrl.checkpoint import checkpoint_file
+
+    for episode, blob in store.newest_first():
+        try:
+            unseal(blob, checkpoint_file(episode))
+        except CorruptCheckpoint:
+            continue
+        return episode, blob
+    return None
+
+
 def export_experiment(
     db: Database,
     experiment_id: str,
@@ -208,7 +259,7 @@ def export_experiment(
         for job in jobs:
             if job.status == "finished":
                 continue  # a finished job never resumes
-            latest = _checkpoint_store(job, artifacts).latest()
+            latest = _newest_intact(_checkpoint_store(job, artifacts))
             if latest is None:
                 continue
             rel = f"checkpoints/{job.id}/{checkpoint_file(latest[0])}"
@@ -271,34 +322,196 @@ class Export:
 
 def read_manifest(root: Path) -> dict[str, Any]:
     path = root / MANIFEST
-    if not path.is_file():
-        raise ExportError(f"{root}: no {MANIFEST}; not an export, or one that did not finish")
-    manifest = json.loads(path.read_text())
+    if path.is_symlink() or not path.is_file():
+        raise ExportError(f"no {MANIFEST} in the folder: not an export, or one that did not finish")
+    try:
+        manifest = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ExportError(f"{MANIFEST} is not JSON: {exc}") from exc
+    if not isinstance(manifest, dict):
+        raise ExportError(f"{MANIFEST} does not hold an object")
     if manifest.get("format") != FORMAT:
-        raise ExportError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
+        raise ExportError(f"{MANIFEST}: format {manifest.get('format')!r} is not {FORMAT!r}")
     if int(manifest.get("version", 0)) > VERSION:
-        raise ExportError(f"{path}: version {manifest.get('version')} is newer than this service reads ({VERSION})")
+        raise ExportError(f"{MANIFEST}: version {manifest.get('version')} is newer than this service reads ({VERSION})")
     return manifest
 
 
+def _inside(root: Path, rel: Any) -> Path:
+    """The file ``rel`` of the export in ``root``, confined to it: a name an export holds, no link on the way.
+
+    The check is made on the name first and then on the folder's own entries (``lstat``,
+    never following a link), so nothing outside the folder is opened, hashed or even
+    looked up, and every refusal reads the same: it never says whether a path exists.
+    """
+    refused = ExportError(f"{MANIFEST} lists {str(rel)[:200]!r}, which is not a plain file of the export")
+    if not isinstance(rel, str) or not _EXPORT_FILE.match(rel):
+        raise refused
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise refused
+    path = root
+    for part in parts:
+        path = path / part
+        if path.is_symlink():
+            raise refused
+    base = root.resolve()
+    resolved = path.resolve()
+    if not resolved.is_relative_to(base) or not path.is_file():
+        raise refused
+    return path
+
+
 def open_export(root: Path) -> Export:
-    """Read and verify an export: every file listed in the manifest, by SHA-256."""
+    """Read and verify an export: every file listed in the manifest, by SHA-256, all inside the folder."""
     root = Path(root)
     manifest = read_manifest(root)
-    for rel, meta in sorted(manifest.get("files", {}).items()):
-        path = root / rel
-        if not path.is_file():
-            raise ExportError(f"{root}: {rel} is missing")
-        if _sha256(path) != meta["sha256"]:
-            raise ExportError(f"{root}: {rel} does not match its SHA-256 in {MANIFEST} (edited or truncated)")
-    jobs = json.loads((root / "jobs.json").read_text())
+    files = manifest.get("files")
+    if not isinstance(files, dict) or any(name not in files for name in _REQUIRED):
+        raise ExportError(f"{MANIFEST} must list {', '.join(_REQUIRED)}")
+    checked = {rel: _inside(root, rel) for rel in sorted(files)}  # every name before any file is read
+    for rel, path in checked.items():
+        meta = files[rel]
+        if not isinstance(meta, dict) or _sha256(path) != meta.get("sha256"):
+            raise ExportError(f"{rel} does not match its SHA-256 in {MANIFEST} (edited or truncated)")
+    try:
+        jobs = json.loads(checked["jobs.json"].read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ExportError(f"jobs.json is not JSON: {exc}") from exc
+    if not isinstance(jobs, list) or not all(isinstance(j, dict) for j in jobs):
+        raise ExportError("jobs.json does not hold a list of jobs")
     exp_id = str(manifest["experiment"]["id"])
     safe_component(exp_id)
     for j in jobs:
         safe_component(j["id"])
         if j["id"] != transitions.job_id_for(exp_id, j["env"], j["method"], int(j["seed"])):
-            raise ExportError(f"{root}: job {j['id']} is not the id of {exp_id}/{j['env']}/{j['method']}/{j['seed']}")
+            raise ExportError(f"job {j['id']} is not the id of {exp_id}/{j['env']}/{j['method']}/{j['seed']}")
     return Export(root, manifest, jobs)
+
+
+# ----------------------------------------------------------------------------- the checks POST applies
+def _field(loc: Any, renames: dict[str, str] | None = None) -> str:
+    """A pydantic error location (or a SpecError field) as a dotted name, with leading parts renamed."""
+    text = ".".join(str(p) for p in loc) if isinstance(loc, (tuple, list)) else str(loc)
+    for old, new in (renames or {}).items():
+        if text == old or text.startswith(old + "."):
+            return new + text[len(old):]
+    return text
+
+
+def _refusal(prefix: str, exc: Exception, renames: dict[str, str] | None = None) -> ExportError:
+    """An ExportError naming the field, as POST /experiments names it (pydantic's loc or SpecError's field)."""
+    from pydantic import ValidationError
+
+    from service.experiments.spec import SpecError
+
+    if isinstance(exc, SpecError):
+        return ExportError(f"{prefix}{_field(exc.field, renames)}: {exc.message}")
+    if isinstance(exc, ValidationError):
+        err = exc.errors()[0]
+        return ExportError(f"{prefix}{_field(err.get('loc', ()), renames)}: {err.get('msg')}")
+    return ExportError(f"{prefix}{exc}")
+
+
+#: a one-job spec's fields, named as the RunSpec names them
+_JOB_FIELDS = {"methods.0.overrides": "run_spec.overrides", "methods.0.name": "run_spec.method",
+               "methods.0": "run_spec.method", "methods": "run_spec.method", "resources.device": "run_spec.device",
+               "resources.threads": "run_spec.threads", "resources": "run_spec", "seeds": "run_spec.seed",
+               "episodes": "run_spec.episodes", "preset": "run_spec.preset", "overrides": "run_spec.overrides",
+               "grid": "run_spec.overrides", "env": "run_spec.env"}
+
+
+def _job_as_spec(run: Any) -> Any:
+    """The job's RunSpec as the one-job spec POST /experiments would expand it from."""
+    from service.experiments.spec import ExperimentSpec
+
+    return ExperimentSpec.model_validate({
+        "name": "imported job", "env": run.env, "methods": [{"name": run.method, "overrides": run.overrides}],
+        "seeds": [run.seed], "episodes": run.episodes, "preset": run.preset,
+        "resources": {"device": run.device, "threads": run.threads},
+    })
+
+
+def check_configs(exp_data: Export) -> None:
+    """Every configuration in the export passes what ``POST /experiments`` checks, or ExportError names the field.
+
+    The experiment's spec goes through ``ExperimentSpec`` and ``check_configs``.  Each job's
+    RunSpec must be one that spec code expands (a one-job spec of its env, method, seed and
+    overrides) and passes the same checks, the size bounds included.  The configuration a
+    job row keeps must be what its RunSpec resolves to here; one stored by another library
+    version (its run key differs from today's) passes the same size bounds instead.
+    """
+    from pydantic import ValidationError
+
+    from casrl.spec import RunSpec
+    from service.core.contract import resolved_config
+    from service.experiments.spec import ExperimentSpec, SpecError
+
+    try:
+        spec = ExperimentSpec.model_validate(exp_data.experiment.get("spec"))
+        spec.check_configs()
+    except (ValidationError, SpecError) as exc:
+        raise _refusal("the experiment's spec: ", exc) from exc
+    checked: set[str] = set()  # jobs that differ only by seed share one check
+    for j in exp_data.jobs:
+        prefix = f"jobs.json: job {j['id']}: "
+        try:
+            run = RunSpec.model_validate(j.get("run_spec"))
+        except ValidationError as exc:
+            raise _refusal(prefix + "run_spec.", exc) from exc
+        if (run.env, run.method, run.seed) != (j["env"], j["method"], int(j["seed"])):
+            raise ExportError(f"{prefix}run_spec: its env, method and seed are not the job's")
+        key = run.model_copy(update={"seed": 0}).model_dump_json()
+        if key not in checked:
+            try:
+                one = _job_as_spec(run)
+                if one.expand()[0].model_dump() != run.model_copy(update={"seed": one.seed_list[0]}).model_dump():
+                    raise ExportError(f"{prefix}run_spec: not a job that POST /experiments creates")
+                one.check_configs()
+            except (ValidationError, SpecError) as exc:
+                raise _refusal(prefix, exc, _JOB_FIELDS) from exc
+            checked.add(key)
+        config = j.get("config")
+        if config is None or not j.get("config_matches_run_key", True):
+            continue  # not stored (see _job_row): the worker resolves the RunSpec
+        if config != resolved_config(run):
+            _check_foreign_config(prefix, j, run, config)
+
+
+def _difference(a: Any, b: Any, path: str = "") -> str | None:
+    """The first dotted key where ``a`` and ``b`` differ, with both values (None when equal)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b), key=str):
+            found = _difference(a.get(key), b.get(key), f"{path}.{key}" if path else str(key))
+            if found is not None:
+                return found
+        return None
+    return None if a == b else f"{path} ({json.dumps(a)[:80]}, here {json.dumps(b)[:80]})"
+
+
+def _check_foreign_config(prefix: str, j: dict[str, Any], run: Any, config: Any) -> None:
+    """A stored configuration other than today's resolution: only from another library version, within bounds."""
+    from pydantic import ValidationError
+
+    from casrl.config import Config
+    from casrl.registry import method_class
+    from service.core.contract import run_key
+    from service.experiments.spec import SpecError
+
+    if j.get("run_key") == run_key(run):
+        from service.core.contract import resolved_config
+
+        where = _difference(config, resolved_config(run)) or "config"
+        raise ExportError(f"{prefix}config.{where}: not what its run_spec resolves to, though its run key is this library's")
+    try:
+        cfg = Config.model_validate(config)
+        method_class(run.method).validate_config(cfg)
+        one = _job_as_spec(run)
+        one._check_size(run.env, 0, one.methods[0], cfg)
+    except SpecError as exc:
+        raise ExportError(f"{prefix}config: {exc.message}") from exc
+    except (ValidationError, ValueError) as exc:
+        raise _refusal(prefix + "config.", exc) from exc
 
 
 def _csv_rows(path: Path, columns: tuple[str, ...]) -> Iterator[dict[str, str]]:
@@ -319,6 +532,7 @@ class ImportResult:
     metric_rows_added: int = 0
     episode_rows_added: int = 0
     checkpoints_added: int = 0
+    checkpoints_refused: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
@@ -378,6 +592,7 @@ def _job_row(exp_id: str, j: dict[str, Any]) -> dict[str, Any]:
 def import_export(db: Database, root: Path, artifacts: ArtifactStore | None = None) -> ImportResult:
     """Load the export in ``root`` into ``db`` (one transaction); checkpoints into ``artifacts``."""
     exp_data = open_export(root)
+    check_configs(exp_data)  # before anything is written: the checks POST /experiments applies
     exp_id = exp_data.experiment_id
     result = ImportResult(exp_id)
     jobs_by_id = {j["id"]: j for j in exp_data.jobs}
@@ -416,7 +631,14 @@ def import_export(db: Database, root: Path, artifacts: ArtifactStore | None = No
                 continue
             target = ("jobs", parts[1], "checkpoints", parts[2])
             if not artifacts.exists(target):
-                artifacts.put_bytes(target, (root / rel).read_bytes())
+                blob = (root / rel).read_bytes()
+                try:  # what a worker would read: checksum, then tensors and plain data only (never unpickled code)
+                    decode_state(blob, parts[2], map_location="cpu")
+                except CorruptCheckpoint as exc:
+                    result.checkpoints_refused.append(rel)
+                    result.notes.append(f"{rel} not imported: {exc}; the job starts over from its stored episodes")
+                    continue
+                artifacts.put_bytes(target, blob)
                 result.checkpoints_added += 1
     elif any(rel.startswith("checkpoints/") for rel in exp_data.manifest.get("files", {})):
         result.notes.append("checkpoints not imported: no artifact store given")
@@ -497,12 +719,18 @@ def _import_rows(
             append_event(session, exp_id, "metrics", {"records": records, "new_rows": sum(len(r["metrics"]) for r in records), "imported": True}, job_id=job_id)
 
 
-__all__ = ["Export", "ExportError", "ImportResult", "export_experiment", "import_export", "open_export", "read_manifest"]
+__all__ = [
+    "ArchiveTooLarge", "Export", "ExportError", "ImportResult", "check_configs", "export_experiment", "import_export",
+    "open_export", "read_manifest",
+]
 
 
 # ----------------------------------------------------------------------------- as one archive (HTTP)
 #: the largest export POST /experiments/import accepts
 MAX_ARCHIVE_BYTES = 2 << 30
+#: what an archive may unpack to by default (the settings ``CASRL_IMPORT_MAX_BYTES`` / ``_MEMBERS`` override them)
+DEFAULT_IMPORT_MAX_BYTES = 4 << 30
+DEFAULT_IMPORT_MAX_MEMBERS = 50_000
 
 
 def pack(root: Path, target: Path) -> None:
@@ -514,16 +742,102 @@ def pack(root: Path, target: Path) -> None:
             tar.add(path, arcname=path.relative_to(root).as_posix(), recursive=False)
 
 
-def unpack(archive: Path, target: Path) -> None:
-    """Extract an uploaded export; only plain files and folders under ``target`` (the 'data' filter)."""
+class _Capped(io.RawIOBase):
+    """The decompressed archive, read through a count: past ``limit`` bytes it raises.
+
+    This bounds everything ``tarfile`` reads (headers and padding included, which it may
+    hold in memory), not only the members' contents, so a small archive of long headers
+    or zeros cannot expand without limit either.
+    """
+
+    def __init__(self, inner: Any, limit: int) -> None:
+        self.inner, self.limit, self.count = inner, limit, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        data = self.inner.read(len(buffer))
+        self.count += len(data)
+        if self.count > self.limit:
+            raise ArchiveTooLarge(f"the archive unpacks to more than {self.limit} bytes")
+        buffer[: len(data)] = data
+        return len(data)
+
+
+def unpack(
+    archive: Path, target: Path, max_bytes: int = DEFAULT_IMPORT_MAX_BYTES, max_members: int = DEFAULT_IMPORT_MAX_MEMBERS
+) -> int:
+    """Extract an uploaded export into ``target`` (an empty folder); returns the bytes written.
+
+    Only plain files and folders, at safe paths under ``target`` (the 'data' filter; links,
+    devices and sparse files are refused).  At most ``max_members`` members and
+    ``max_bytes`` bytes of content, counted as the content streams to disk, never taken
+    from the headers: past either cap the extraction stops, everything it wrote is removed,
+    and :class:`ArchiveTooLarge` says which cap (settings ``CASRL_IMPORT_MAX_BYTES``,
+    ``CASRL_IMPORT_MAX_MEMBERS``).
+    """
+    import gzip
     import tarfile
 
-    with tarfile.open(archive, "r:gz") as tar:
-        try:
-            tar.extractall(target, filter="data")
-        except tarfile.FilterError as exc:
-            raise ExportError(f"archive refused: {exc}") from exc
+    target.mkdir(parents=True, exist_ok=True)
+    base = target.resolve()
+    written, members = 0, 0
+    # the tar stream itself (headers, padding) may exceed the content by 1 KiB per member, plus its end blocks
+    stream_limit = max_bytes + 1024 * (max_members + 1) + (1 << 20)
+    try:
+        with gzip.open(archive, "rb") as raw, io.BufferedReader(_Capped(raw, stream_limit), 1 << 16) as capped:
+            with tarfile.open(fileobj=capped, mode="r|") as tar:
+                for member in tar:
+                    members += 1
+                    if members > max_members:
+                        raise ArchiveTooLarge(f"the archive holds more than {max_members} members")
+                    if not (member.isfile() or member.isdir()) or member.issparse():
+                        raise ExportError(f"archive refused: {member.name[:200]!r} is not a plain file or folder")
+                    try:
+                        safe = tarfile.data_filter(member, str(base))  # no absolute path, no '..', no device
+                    except tarfile.FilterError as exc:
+                        raise ExportError(f"archive refused: {exc}") from exc
+                    path = base / safe.name
+                    if not path.resolve().is_relative_to(base):
+                        raise ExportError(f"archive refused: {member.name[:200]!r} is outside the export")
+                    if member.isdir():
+                        path.mkdir(parents=True, exist_ok=True)
+                        continue
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    source = tar.extractfile(member)
+                    assert source is not None
+                    with path.open("xb") as out:
+                        while block := source.read(1 << 20):
+                            if written + len(block) > max_bytes:  # checked before the block reaches the disk
+                                raise ArchiveTooLarge(f"the archive unpacks to more than {max_bytes} bytes")
+                            out.write(block)
+                            written += len(block)
+    except ArchiveTooLarge as exc:
+        _empty(target)
+        refused = ArchiveTooLarge(f"{exc} (this service's limit; CASRL_IMPORT_MAX_BYTES / CASRL_IMPORT_MAX_MEMBERS)")
+        refused.written = written  # what had reached the disk when it stopped (all of it removed)
+        raise refused from None
+    except FileExistsError as exc:
+        _empty(target)
+        raise ExportError("archive refused: it holds a file twice") from exc
+    except (tarfile.TarError, EOFError, gzip.BadGzipFile, zlib_error) as exc:
+        _empty(target)
+        raise ExportError(f"not a gzipped tar archive ({type(exc).__name__}: {exc})") from exc
+    except BaseException:
+        _empty(target)
+        raise
     entries = [p for p in target.iterdir()]
     if len(entries) == 1 and entries[0].is_dir() and not (target / MANIFEST).exists():
         for p in entries[0].iterdir():  # a folder packed with its own name on top
             p.rename(target / p.name)
+    return written
+
+
+def _empty(folder: Path) -> None:
+    """Removes what an extraction wrote into ``folder`` (the folder stays)."""
+    for entry in folder.iterdir():
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
