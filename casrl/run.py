@@ -25,8 +25,9 @@ from casrl.device import select_device, set_threads
 from casrl.methods.base import Method
 from casrl.planning.cem import PlanningStopped
 from casrl.planning.mpc import stop_check, throttled
+from casrl.pretrain_cache import PretrainCache, decode_entry, encode_entry, pretrain_key
 from casrl.registry import disturbance_space, make_env, make_task, method_class
-from casrl.sinks import MetricsSink
+from casrl.sinks import TIMING_METRICS, MetricsSink
 from casrl.spec import RunSpec
 
 PHASES = ("pretrain", "adapt", "eval")
@@ -159,8 +160,13 @@ def run(
     resume: bool = True,
     should_stop: Callable[[], bool] | None = None,
     on_episode: Callable[[dict[str, Any], int, int], None] | None = None,
+    pretrain_cache: PretrainCache | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) one job: ``run_spec`` -> metrics in ``sink``, state in ``checkpoint_store``.
+
+    With a ``pretrain_cache``, a run that starts from scratch reuses the pre-training of an
+    earlier run with the same pre-training (:mod:`casrl.pretrain_cache`), or leaves its own
+    there for the next; the summary's ``pretrain_cache`` says which entry and whether it hit.
 
     Raises :class:`RunStopped` when ``should_stop`` fires and ``FloatingPointError`` on a
     non-finite loss.  Returns a small summary (per-phase mean return and violation rate).
@@ -188,20 +194,49 @@ def run(
         done = state["done"]
 
     summary: dict[str, list[dict[str, float]]] = {p: [] for p in PHASES}
+
+    def save(k: int) -> None:
+        checkpoint_store.save(
+            k,
+            _serialize({"fingerprint": fingerprint, "done": k, "method": method.state_dict(), "torch_rng": torch.get_rng_state()}),
+        )
+
+    resumed_from = done
+    n_pre = sum(p.phase == "pretrain" for p in schedule)
+    cache: dict[str, Any] | None = None
+    if pretrain_cache is not None and n_pre and done == 0 and (sig := method.pretrain_signature()) is not None:
+        key = pretrain_key(run_spec.env, run_spec.seed, sig)
+        blob = pretrain_cache.get(key)
+        entry = decode_entry(blob, key, device) if blob is not None else None
+        cache = {"key": key, "hit": entry is not None}
+        if entry is not None:
+            shared, records = entry
+            method.load_pretrain_state(shared)
+            method.end_phase("pretrain")
+            # the compute was spent by the run that made the entry: this run's cost shows none of it
+            replayed = [{**r, "metrics": {**r["metrics"], **{m: 0.0 for m in TIMING_METRICS if m in r["metrics"]}}}
+                        for r in records]
+            sink.write(replayed)
+            save(n_pre)
+            done = n_pre
+            for i, r in enumerate(replayed):
+                summary["pretrain"].append(r["metrics"])
+                if on_episode is not None:
+                    on_episode(r, i + 1, len(schedule))
+    pretrain_records: list[dict[str, Any]] = []
     try:
         for k in range(done, len(schedule)):
             plan = schedule[k]
             record = run_episode(env, method, plan, should_stop)
             last_of_phase = k + 1 == len(schedule) or schedule[k + 1].phase != plan.phase
+            if plan.phase == "pretrain":
+                pretrain_records.append(record)
+                if last_of_phase and cache is not None and not cache["hit"] and len(pretrain_records) == n_pre:
+                    pretrain_cache.put(cache["key"], encode_entry(method.pretrain_state(), pretrain_records))
             if last_of_phase:
                 method.end_phase(plan.phase)
             sink.write([record])  # before the checkpoint: a crash in between replays, never loses
-            checkpoint_store.save(
-                k + 1,
-                _serialize(
-                    {"fingerprint": fingerprint, "done": k + 1, "method": method.state_dict(), "torch_rng": torch.get_rng_state()}
-                ),
-            )
+            save(k + 1)
             summary[plan.phase].append(record["metrics"])
             if on_episode is not None:
                 on_episode(record, k + 1, len(schedule))
@@ -213,7 +248,8 @@ def run(
 
     return {
         "episodes": len(schedule),
-        "resumed_from": done,
+        "resumed_from": resumed_from,
+        "pretrain_cache": cache,
         **{
             phase: {"episodes": len(rows), "return": mean(rows, "return"), "violation_rate": mean(rows, "violation_rate")}
             for phase, rows in summary.items()

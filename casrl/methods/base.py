@@ -100,6 +100,24 @@ class Method(ABC):
         """Everything a resumed run needs to produce the same numbers (models, optimisers, buffers, RNGs, counters)."""
         return {name: snapshot(getattr(self, name)) for name in self._checkpointed()}
 
+    # ---- pre-training shared with other runs (casrl.pretrain_cache) -------------------
+    #: the attributes a method's pre-training leaves behind that other methods' pre-training would
+    #: compute identically; empty = its pre-training is its own (never cached)
+    pretrain_shared: ClassVar[tuple[str, ...]] = ()
+
+    def pretrain_signature(self) -> dict[str, Any] | None:
+        """What decides this run's pre-training besides env and seed (the cache key's body), or None."""
+        return None
+
+    def pretrain_state(self) -> dict[str, Any]:
+        return {name: snapshot(getattr(self, name)) for name in self.pretrain_shared}
+
+    def load_pretrain_state(self, state: dict[str, Any]) -> None:
+        for name in self.pretrain_shared:
+            restored = restore(getattr(self, name), state[name])
+            if restored is not None:
+                setattr(self, name, restored)
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for name in self._checkpointed():
             restored = restore(getattr(self, name), state[name])

@@ -8,7 +8,7 @@ in what they learn after each episode.
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -24,6 +24,9 @@ from casrl.planning.rollout import JointStep, ParticleLayout, StepFn
 
 class ModelBasedMethod(ContextRecorder, Method):
     checkpointed = ("h", "h_opt", "pretrain_data", "planner", "pretrain_episodes_done", "h_trained", "dev_gen")
+    #: every model-based method pre-trains h the same way (``pretrain_act``, ``end_pretrain_episode``)
+    pretrain_shared = ("generator", "np_rng", "dev_gen", "h", "h_opt", "pretrain_data", "planner",
+                       "pretrain_episodes_done", "h_trained")
     #: True when every learned particle carries its own latent draw (CASRL's z): its rows never dedupe
     learned_latent: ClassVar[bool] = False
 
@@ -58,6 +61,24 @@ class ModelBasedMethod(ContextRecorder, Method):
         self.pretrain_episodes_done = 0
         self.h_trained = False
         self.reset_context()
+
+    def pretrain_signature(self) -> dict[str, Any] | None:
+        """Everything that decides h's pre-training: its settings, the planner's (less what a rollout
+        without a prior block never reads) and the planner's row layout, which sets the batch shapes
+        and so the float reduction order of its MPC episodes."""
+        from casrl.pretrain_cache import PLANNER_FIELDS_UNUSED_IN_PRETRAINING
+
+        cfg = self.cfg
+        return {
+            "env_config": cfg.env.model_dump(mode="json"),
+            "pretrain": cfg.pretrain.model_dump(mode="json"),
+            "ensemble": cfg.ensemble.model_dump(mode="json"),
+            "cem": cfg.cem.model_dump(mode="json"),
+            "planner": cfg.planner.model_dump(mode="json", exclude=set(PLANNER_FIELDS_UNUSED_IN_PRETRAINING)),
+            "learned_per": self.planner.layout.learned_per,
+            "compute_dtype": str(self.planner.compute_dtype),
+            "device": self.device.type,
+        }
 
     # ---- model inputs -------------------------------------------------------------
     def model_input(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

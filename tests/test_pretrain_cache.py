@@ -1,0 +1,73 @@
+"""Pre-training once per seed: a run that reuses another's gives the numbers it would have computed."""
+
+from pathlib import Path
+
+from casrl import RunSpec, run
+from casrl.checkpoint import MemoryCheckpointStore
+from casrl.pretrain_cache import DirectoryPretrainCache, MemoryPretrainCache
+from casrl.sinks import TIMING_METRICS, ListSink
+from resume_helpers import assert_same_numbers
+
+TINY = {"env.episode_steps": 10, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 1}, "adapt_episodes": 3}
+#: the study preset's propagation: deterministic rows, deduplicated for PETS but not for CASRL (its z)
+MEMBER_MEAN = {"planner.learned_propagation": "member_mean", "planner.prior_propagation": "member_mean",
+               "planner.common_random_numbers": True}
+
+
+def _run(method: str, cache=None, store=None, **extra) -> tuple[list[dict], dict]:
+    sink = ListSink()
+    spec = RunSpec(env="cartpole", method=method, seed=1, preset="smoke", overrides={**TINY, **extra})
+    out = run(spec, sink, store or MemoryCheckpointStore(), pretrain_cache=cache)
+    return sink.records, out
+
+
+def test_a_variant_started_from_another_variants_pretraining_computes_the_same_numbers() -> None:
+    fresh, _ = _run("casrl-no-prior")
+    cache = MemoryPretrainCache()
+    _, first = _run("casrl", cache)
+    assert first["pretrain_cache"]["hit"] is False and len(cache.blobs) == 1
+    reused, second = _run("casrl-no-prior", cache)
+    assert second["pretrain_cache"] == {"key": first["pretrain_cache"]["key"], "hit": True}
+    assert_same_numbers(reused, fresh)  # every metric of every phase, g_0's training after the cache included
+    pre = [r for r in reused if r["phase"] == "pretrain"]
+    assert pre and all(r["metrics"][m] == 0.0 for r in pre for m in TIMING_METRICS)  # no compute was spent on them
+    # PETS pre-trains the same way where the planner's rows are the same (sampled propagation)
+    pets_fresh, _ = _run("pets")
+    pets, third = _run("pets", cache)
+    assert third["pretrain_cache"]["hit"] and len(cache.blobs) == 1
+    assert_same_numbers(pets, pets_fresh)
+
+
+def test_pretraining_with_other_planner_rows_is_another_entry() -> None:
+    """With deterministic rows PETS plans one row per member and CASRL one per particle: its T_pre
+    MPC episodes then differ in float order, so the two never share an entry."""
+    cache = MemoryPretrainCache()
+    _, a = _run("casrl", cache, **MEMBER_MEAN)
+    _, b = _run("pets", cache, **MEMBER_MEAN)
+    assert not b["pretrain_cache"]["hit"] and a["pretrain_cache"]["key"] != b["pretrain_cache"]["key"]
+    # and a change to pre-training itself is another entry
+    _, c = _run("casrl", cache, **MEMBER_MEAN, **{"pretrain.random_episodes": 1})
+    assert not c["pretrain_cache"]["hit"] and len(cache.blobs) == 3
+
+
+def test_a_damaged_entry_is_ignored_and_a_cached_run_resumes_exactly(tmp_path: Path) -> None:
+    cache = DirectoryPretrainCache(tmp_path / "pre")
+    fresh, _ = _run("casrl", cache)
+    (entry,) = (tmp_path / "pre").glob("*.pt")
+    blob = bytearray(entry.read_bytes())
+    blob[-100] ^= 0xFF
+    entry.write_bytes(bytes(blob))
+    again, out = _run("casrl", cache)
+    assert out["pretrain_cache"]["hit"] is False  # the checksum fails: pre-trained afresh, same numbers
+    assert_same_numbers(again, fresh)
+    # a fresh cache entry, then a run that hits it, stops, and resumes from its checkpoint
+    cache = MemoryPretrainCache()
+    _run("casrl", cache)
+    store = MemoryCheckpointStore()
+    hit, _ = _run("casrl", cache, store=store)
+    n_pre = sum(r["phase"] == "pretrain" for r in hit)
+    resumed = MemoryCheckpointStore()
+    resumed.blobs = {n_pre + 1: store.blobs[n_pre + 1]}
+    rest, out = _run("casrl", cache, store=resumed)
+    assert out["pretrain_cache"] is None and out["resumed_from"] == n_pre + 1  # a resumed run does not consult it
+    assert_same_numbers(rest, hit[n_pre + 1:])
