@@ -321,9 +321,13 @@ def planned_episodes(episodes: int) -> int:
 
 def run_stage(stack: Stack, database_url: str, name: str, start: Callable[[], None], end: Callable[[], None],
               outage_s: float, episodes: int, endpoints: list[str], during: Callable[[], dict[str, Any]] | None = None,
-              ) -> dict[str, Any]:
-    """One job, one fault of ``outage_s`` once the job has stored an episode, then the job's outcome."""
-    code, body = stack.submit(name, episodes)
+              seed: int = 0) -> dict[str, Any]:
+    """One job, one fault of ``outage_s`` once the job has stored an episode, then the job's outcome.
+
+    Each stage runs its own seed: a spec equal to an earlier stage's would adopt that
+    stage's finished job instead of running one (the resubmit rule).
+    """
+    code, body = stack.submit(name, episodes, seeds=[seed])
     if code not in (200, 201):
         return {"error": f"submission answered {code}: {body}"}
     job_id = body["jobs"][0]["id"]
@@ -414,18 +418,24 @@ def main(argv: list[str] | None = None) -> int:
                     result[stage] = {"skipped": "mounting a tmpfs needs root"}
                 elif stage == "artifact_full":
                     result[stage] = run_stage(stack, pg.url, stage, art.fill, art.free, fault, episodes, ["/health"],
-                                              during=lambda: {"artifact_files_left_by_health": _leftovers(art.path)})
+                                              during=lambda: {"artifact_files_left_by_health": _leftovers(art.path)},
+                                              seed=1)
                 elif stage == "artifact_readonly":
                     result[stage] = run_stage(stack, pg.url, stage, lambda: art.remount("ro"),
-                                              lambda: art.remount("rw"), fault, episodes, ["/health"])
+                                              lambda: art.remount("rw"), fault, episodes, ["/health"], seed=2)
                 elif stage == "redis":
                     result[stage] = run_stage(stack, pg.url, stage, redis.stop, redis.start, fault, episodes,
-                                              ["/health", "/experiments"])
+                                              ["/health", "/experiments"], seed=3)
+            stack.stop()  # before the SQLite stage: its processes would only compete for the cores
+            pg.remove()
         elif pg_stages:
             result["postgres"] = {"skipped": f"no PostgreSQL binaries in {PG_BIN}"}
         if "sqlite_full" in stages:
-            result["sqlite_full"] = (_sqlite_full(base, redis, fault, bound, episodes) if can_mount
-                                     else {"skipped": "mounting a tmpfs needs root"})
+            try:
+                result["sqlite_full"] = (_sqlite_full(base, redis, fault, bound, episodes) if can_mount
+                                         else {"skipped": "mounting a tmpfs needs root"})
+            except Exception as exc:  # noqa: BLE001 - the line still reports the other stages
+                result["sqlite_full"] = {"error": f"{type(exc).__name__}: {exc}"}
     finally:
         for fn in reversed(cleanups):
             with contextlib.suppress(Exception):

@@ -80,10 +80,11 @@ def test_a_postgres_outage_longer_than_the_old_retries_costs_no_job_a_life(
     the bound is 30 s (production: 300 s against a 60 s outage).
     """
     settings = make_settings(tmp_path, private_pg.url, redis_url, db_outage_s=30.0)
+    bound = "30"
     [job_id] = submit(settings, episodes=10, **LONG)
     n = expected_episodes(10, **LONG)
     worker = start_worker(settings, "--name", f"pg-outage-{os.getpid()}",
-                          CASRL_DB_OUTAGE_S=str(settings.db_outage_s))
+                          CASRL_DB_OUTAGE_S=bound)
     try:
         with TestClient(create_app(settings, reaper=False), raise_server_exceptions=False) as api:
             wait_until(lambda: job(settings, job_id).episodes_done >= 2, timeout=180, what="two stored episodes")
@@ -124,7 +125,7 @@ def test_sqlite_on_a_full_disk_holds_the_job_and_answers_503(tmp_path: Path, red
         with sqlite3.connect(disk.path / "casrl.db") as conn:  # an empty WAL: the next write needs new space
             conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         disk.fill()
-        worker = start_worker(settings, CASRL_DB_OUTAGE_S=str(settings.db_outage_s))
+        worker = start_worker(settings, CASRL_DB_OUTAGE_S="60")
         try:
             with TestClient(create_app(settings, reaper=False), raise_server_exceptions=False) as api:
                 health = api.get("/health")
@@ -160,7 +161,7 @@ def test_a_full_artifact_store_pauses_the_job_and_health_leaves_no_file(
         settings = make_settings(tmp_path, sqlite_url, redis_url, artifact_url=str(store.path),
                                  artifact_outage_s=60.0)
         [job_id] = submit(settings, episodes=10, **LONG)
-        worker = start_worker(settings, CASRL_ARTIFACT_OUTAGE_S=str(settings.artifact_outage_s))
+        worker = start_worker(settings, CASRL_ARTIFACT_OUTAGE_S="60")
         try:
             with TestClient(create_app(settings, reaper=False), raise_server_exceptions=False) as api:
                 wait_until(lambda: job(settings, job_id).episodes_done >= 2, timeout=180, what="two stored episodes")
@@ -224,6 +225,7 @@ def test_chaos_short_loses_and_duplicates_nothing(mount_ok: None) -> None:
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for stage in ("postgres", "artifact_full", "artifact_readonly", "redis", "sqlite_full"):
         assert result[stage]["job_status"] == "finished", (stage, result[stage])
+        assert result[stage].get("running_at_fault", True), (stage, "the fault missed the job", result[stage])
         assert result[stage]["lost_count"] == 0, (stage, result[stage])
     assert result["total"]["episodes_lost"] == result["total"]["episodes_duplicated"] == 0, result
     assert result["total"]["jobs_failed"] == 0 and result["total"]["500s"] == 0, result
