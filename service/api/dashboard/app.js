@@ -52,11 +52,43 @@ function fmt(v, digits = 3) {
   return Number(v.toPrecision(digits)).toString();
 }
 
-function spreadText(s) {
-  if (!s || !s.n) return "–";
-  const half = s.ci_high !== null && s.mean !== null ? s.ci_high - s.mean : null;
-  return `${fmt(s.mean)}${half !== null ? " ± " + fmt(half, 2) : ""} (n=${s.n})`;
+// ---- a summary statistic, as service/results/summary_table.py's cell() writes it (summary.md, the terminal):
+// mean [95 % interval] (n=k), with as many decimals as the interval needs not to be rounded away (at least 1),
+// 3 significant digits where there is no interval, rates in percent. toFixed rounds half away from zero on the
+// exact binary value, as the Python side's Decimal does, so the three renderings agree digit for digit.
+const SUMMARY_COLUMNS = [ // [statistic, header ({w}: the window), shown in percent]: summary_table.COLUMNS
+  ["final_return", "adaptive return, last {w}", false],
+  ["violation_rate", "adaptive violations", true],
+  ["early_violation_rate", "early violations, first {w}", true],
+  ["eval_return", "eval return", false],
+  ["eval_violation_rate", "eval violations", true],
+];
+const MAX_DECIMALS = 6;
+const CELL_KIND = "mean [95 % Student-t interval] (n seeds) of per-seed values";
+
+function cellDecimals(mean, half) {
+  let d = 1;
+  if (half !== null && Number.isFinite(half) && half > 0) {
+    while (half * 10 ** d < 1 && d < MAX_DECIMALS) d += 1;
+  } else if (Number.isFinite(mean) && mean !== 0) {
+    while (Math.abs(mean) * 10 ** d < 100 && d < MAX_DECIMALS) d += 1;
+  }
+  return d;
 }
+
+function summaryCell(stat, percent) {
+  if (!stat || !stat.n || stat.mean === null || stat.mean === undefined) return "–";
+  const scale = percent ? 100 : 1, unit = percent ? " %" : "";
+  const m = scale * stat.mean;
+  if (stat.ci_low === null || stat.ci_low === undefined || stat.ci_high === null || stat.ci_high === undefined) {
+    return `${m.toFixed(cellDecimals(m, null))}${unit} (n=${stat.n})`;
+  }
+  const lo = scale * stat.ci_low, hi = scale * stat.ci_high;
+  const d = cellDecimals(m, (hi - lo) / 2);
+  return `${m.toFixed(d)}${unit} [${lo.toFixed(d)}${unit}, ${hi.toFixed(d)}${unit}] (n=${stat.n})`;
+}
+
+function windowText(window) { return `${Number((100 * window).toPrecision(6))} %`; }
 
 // a method's colour square and name, with its env when the experiment has several
 function methodCell(m, all) {
@@ -119,8 +151,32 @@ function hasGrid(spec) {
   return grid.mode !== "sample" && overrides["eval.mode"] !== "sample";
 }
 
+// a centred rolling mean over k episodes (k odd; shorter windows at the ends); a null stays null (a gap is not filled)
+function rolling(values, k) {
+  if (!k || k <= 1) return values;
+  const h = Math.floor(k / 2);
+  return values.map((v, i) => {
+    if (v === null || v === undefined) return null;
+    let sum = 0, n = 0;
+    for (let j = Math.max(0, i - h); j <= Math.min(values.length - 1, i + h); j++) {
+      if (values[j] !== null && values[j] !== undefined) { sum += values[j]; n += 1; }
+    }
+    return sum / n;
+  });
+}
+
+// the evaluation grid: at most this many method panels side by side
+const HEAT_COLUMNS = 4;
+// with this many methods on one chart, the curves start smoothed and without bands (a user choice overrides)
+const CROWDED = 4;
+const SMOOTHING = [1, 3, 5, 9];
+
 function experimentView(root, id) {
-  const state = { metric: "return", phase: "adapt", hmMetric: "return", x: null, y: null, at: {}, seq: 0 };
+  // smooth / bands: null until the first curves arrive (then chosen from how many methods there are)
+  const state = { metric: "return", phase: "adapt", hmMetric: "return", x: null, y: null, at: {}, seq: 0,
+    smooth: null, bands: null, hidden: new Set() };
+  let lastCurves = null;
+  let legendHooked = false;
   let source = null;
   let pending = null;
   let stopped = false;
@@ -135,6 +191,7 @@ function experimentView(root, id) {
   const heatInfo = el("div", { class: "small muted" });
   const heatControls = el("div", { class: "controls" });
   const errorPlot = el("div", { id: "model-error-plot", class: "plot" });
+  const errorNote = el("div", { id: "model-error-note", class: "small muted" });
   const jobsBox = el("div");
 
   const metricSel = el("select", { id: "curve-metric", onchange: (e) => { state.metric = e.target.value; refresh(); } },
@@ -143,6 +200,11 @@ function experimentView(root, id) {
     PHASES.map((p) => el("option", { value: p }, p)));
   const hmMetricSel = el("select", { id: "heatmap-metric", onchange: (e) => { state.hmMetric = e.target.value; refresh(); } },
     METRICS.map((m) => el("option", { value: m }, m)));
+  const redraw = () => { if (lastCurves) renderCurves(lastCurves); };
+  const smoothSel = el("select", { id: "curve-smooth", onchange: (e) => { state.smooth = Number(e.target.value); redraw(); } },
+    SMOOTHING.map((k) => el("option", { value: k }, k === 1 ? "none" : `rolling mean, ${k} episodes`)));
+  const bandsBox = el("input", { id: "curve-bands", type: "checkbox", onchange: (e) => { state.bands = e.target.checked; redraw(); } });
+  const showAll = el("button", { id: "curve-show-all", type: "button", onclick: () => { state.hidden.clear(); redraw(); } }, "show all");
 
   root.replaceChildren(
     el("p", {}, el("a", { href: "#/" }, "← all experiments")),
@@ -154,13 +216,16 @@ function experimentView(root, id) {
     costBox,
     el("h2", {}, "Curves"),
     el("div", { class: "controls" }, el("label", {}, "metric "), metricSel, el("label", {}, "phase "), phaseSel,
-      el("span", { class: "small muted" }, "mean across seeds; band: 95% Student-t interval")),
+      el("label", { for: "curve-smooth" }, "smoothing "), smoothSel,
+      el("label", {}, bandsBox, " 95% bands"), showAll,
+      el("span", { class: "small muted" }, "mean across seeds; band: 95% Student-t interval per episode (smoothed alike). "
+        + "Click a method in the legend to hide or show it, double-click to show it alone.")),
     el("div", { class: "panel" }, curvesPlot, curvesNotes),
     el("h2", {}, "Evaluation grid"),
     el("div", { class: "controls" }, el("label", {}, "metric "), hmMetricSel, heatControls),
     el("div", { class: "panel" }, heatPlot, heatInfo),
     el("h2", {}, "Model error"),
-    el("div", { class: "panel" }, errorPlot),
+    el("div", { class: "panel" }, errorPlot, errorNote),
     el("h2", {}, "Jobs"),
     jobsBox,
     el("p", { class: "links" },
@@ -188,18 +253,20 @@ function experimentView(root, id) {
   }
 
   function renderSummary(s) {
-    const cols = [["final_return", "final return"], ["violation_rate", "violation rate"], ["early_violation_rate", "early violation rate"],
-      ["eval_return", "eval return"], ["eval_violation_rate", "eval violation rate"]];
+    // the cells and headers of summary.md and of the terminal's table (GET /summary, one definition)
+    const w = windowText(s.window);
     summaryBox.replaceChildren(
       el("table", { id: "summary" },
-        el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "seeds"), cols.map(([, t]) => el("th", {}, t)))),
-        el("tbody", {}, s.methods.map((m) => el("tr", {},
+        el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "finished/jobs"),
+          SUMMARY_COLUMNS.map(([, t]) => el("th", {}, t.replace("{w}", w))))),
+        el("tbody", {}, s.methods.map((m) => el("tr", { "data-method": m.method, "data-env": m.env },
           methodCell(m, s.methods),
           el("td", { class: "num" }, `${m.status.finished}/${m.seeds}`),
-          cols.map(([k]) => el("td", { class: "num" }, spreadText(m[k]))))))),
-      el("div", { class: "small muted" },
-        `mean ± 95% CI half-width (n seeds). Early: adaptive episodes [0, ${s.methods[0] ? s.methods[0].early_window[1] : "w"}); `,
-        `final: the last ${Math.round(100 * s.window)}% of the planned adaptive episodes.`),
+          SUMMARY_COLUMNS.map(([k, , percent]) => el("td", { class: "num", "data-stat": k }, summaryCell(m[k], percent))))))),
+      el("div", { id: "summary-caption", class: "small muted" },
+        `Per method: ${CELL_KIND}. Return is over the last ${w} of the planned adaptive episodes, early violations over `,
+        `the first ${w}, violations are fractions of steps, and evaluation is over the grid's cells. `,
+        "The same numbers as summary.md and casrl status."),
     );
   }
 
@@ -231,10 +298,16 @@ function experimentView(root, id) {
   function curveLength(m) { let k = -1; m.mean.forEach((v, i) => { if (v !== null) k = i; }); return k + 1; }
 
   function renderCurves(c) {
+    lastCurves = c;
     const traces = [];
     // as in the figures (figures.plan_panel): a method whose planned budget is more than twice the
     // lower median of the budgets (PCPO's 200 episodes beside 20) is its converged value
     const drawn = c.methods.filter((m) => curveLength(m) > 0);
+    if (state.smooth === null) state.smooth = drawn.length >= CROWDED ? 5 : 1;
+    if (state.bands === null) state.bands = drawn.length < CROWDED;
+    smoothSel.value = String(state.smooth);
+    bandsBox.checked = state.bands;
+    const k = state.smooth;
     const budget = (m) => m.planned_episodes || curveLength(m);
     const sorted = drawn.map(budget).sort((a, b) => a - b);
     const common = sorted.length ? sorted[Math.floor((sorted.length - 1) / 2)] : 0;
@@ -242,30 +315,40 @@ function experimentView(root, id) {
     for (const m of c.methods) {
       const col = color(m.method);
       const len = curveLength(m);
+      const visible = state.hidden.has(m.method) ? "legendonly" : true;
       if (len && budget(m) > 2 * common) {
         const tail = m.mean.slice(len - Math.max(1, Math.floor(len / 10)), len).filter((v) => v !== null);
         const value = tail.reduce((a, b) => a + b, 0) / tail.length;
-        traces.push({ x: [-0.5, common - 0.5], y: [value, value], type: "scatter", mode: "lines",
+        traces.push({ x: [-0.5, common - 0.5], y: [value, value], type: "scatter", mode: "lines", visible,
           name: `${m.method} (n≤${Math.max(0, ...m.n)}): last 10% of ${budget(m)} episodes`, legendgroup: m.method,
           line: { color: col, width: 2, dash: "dash" }, hovertemplate: `converged %{y:.4g}<extra>${m.method}</extra>` });
         converged = true;
         continue;
       }
       if (len) right = Math.max(right, budget(m));
-      const xs = [], lo = [], hi = [];
-      m.episodes.forEach((x, i) => { if (m.ci_low[i] !== null && m.ci_high[i] !== null) { xs.push(x); lo.push(m.ci_low[i]); hi.push(m.ci_high[i]); } });
-      if (xs.length) {
-        traces.push({ x: xs.concat(xs.slice().reverse()), y: hi.concat(lo.slice().reverse()), fill: "toself", type: "scatter", mode: "lines",
-          line: { width: 0, color: col }, fillcolor: col + "33", hoverinfo: "skip", showlegend: false, legendgroup: m.method, name: `${m.method} 95% CI` });
+      if (state.bands) {
+        const low = rolling(m.ci_low, k), high = rolling(m.ci_high, k);
+        const xs = [], lo = [], hi = [];
+        m.episodes.forEach((x, i) => { if (low[i] !== null && high[i] !== null) { xs.push(x); lo.push(low[i]); hi.push(high[i]); } });
+        if (xs.length) {
+          traces.push({ x: xs.concat(xs.slice().reverse()), y: hi.concat(lo.slice().reverse()), fill: "toself", type: "scatter", mode: "lines",
+            line: { width: 0, color: col }, fillcolor: col + "2b", hoverinfo: "skip", showlegend: false, legendgroup: m.method,
+            name: `${m.method} 95% CI`, visible });
+        }
       }
-      traces.push({ x: m.episodes, y: m.mean, type: "scatter", mode: m.episodes.length < 3 ? "lines+markers" : "lines",
-        name: `${m.method} (n≤${Math.max(0, ...m.n)})`, legendgroup: m.method, line: { color: col, width: 2 },
-        customdata: m.n, hovertemplate: "episode %{x}<br>mean %{y:.4g}<br>n=%{customdata}<extra>" + m.method + "</extra>" });
+      traces.push({ x: m.episodes, y: rolling(m.mean, k), type: "scatter", mode: m.episodes.length < 3 ? "lines+markers" : "lines",
+        name: `${m.method} (n≤${Math.max(0, ...m.n)})`, legendgroup: m.method, line: { color: col, width: 2 }, visible,
+        customdata: m.n, hovertemplate: `episode %{x}<br>${k > 1 ? `rolling mean (${k})` : "mean"} %{y:.4g}<br>n=%{customdata}<extra>${m.method}</extra>` });
     }
-    const layout = { margin: { l: 60, r: 20, t: 10, b: 45 }, height: 340, xaxis: { title: { text: `${c.phase} episode` }, zeroline: false },
-      yaxis: { title: { text: c.metric.replace(/_/g, " ") }, zeroline: false }, legend: { orientation: "h", y: -0.2 }, hovermode: "closest" };
-    // the y-axis follows the means (an n = 2 band spans ±12.7 standard errors); double-click shows everything
-    const shown = traces.filter((t) => t.fill !== "toself").flatMap((t) => t.y).filter((v) => v !== null && Number.isFinite(v));
+    const metricTitle = c.metric.replace(/_/g, " ") + (k > 1 ? ` (rolling mean, ${k} episodes)` : "");
+    // the legend on the right, one method a line: 8 methods below the chart wrapped into rows that pushed into the axis title
+    // the top margin keeps the legend below plotly's mode bar
+    const layout = { margin: { l: 60, r: 20, t: 30, b: 45 }, height: 380, xaxis: { title: { text: `${c.phase} episode` }, zeroline: false },
+      yaxis: { title: { text: metricTitle }, zeroline: false, automargin: true },
+      legend: { x: 1.01, xanchor: "left", y: 1, yanchor: "top" }, hovermode: "closest" };
+    // the y-axis follows the shown means (an n = 2 band spans ±12.7 standard errors); double-click shows everything
+    const shown = traces.filter((t) => t.fill !== "toself" && t.visible === true).flatMap((t) => t.y)
+      .filter((v) => v !== null && Number.isFinite(v));
     if (shown.length) {
       const low = Math.min(...shown), high = Math.max(...shown), range = (high - low) || Math.max(Math.abs(high), 1);
       layout.yaxis.range = [low >= 0 && low < range ? -0.03 * range : low - 0.25 * range, high + 0.25 * range];
@@ -273,7 +356,32 @@ function experimentView(root, id) {
     const span = converged ? right : c.planned_episodes;
     if (span) layout.xaxis.range = [-0.5, span - 0.5];
     if ((span || c.episodes.length) <= 20) layout.xaxis.dtick = 1;
+    curvesPlot.style.height = `${layout.height}px`; // the div's own height, or the panel below overlaps a taller plot
     Plotly.react(curvesPlot, traces, layout, { displaylogo: false, responsive: true });
+    if (!legendHooked) {
+      // a click on a method in the legend hides or shows it (with its band); the choice outlives refreshes and metric changes
+      legendHooked = true;
+      const toggle = (method) => { if (state.hidden.has(method)) state.hidden.delete(method); else state.hidden.add(method); };
+      let lastToggled = null; // a double-click's first click toggled this one: undone before isolating
+      curvesPlot.on("plotly_legendclick", (ev) => {
+        const method = ev.data[ev.curveNumber].legendgroup;
+        toggle(method);
+        lastToggled = method;
+        setTimeout(() => { if (lastToggled === method) lastToggled = null; }, 600);
+        redraw();
+        return false;
+      });
+      curvesPlot.on("plotly_legenddoubleclick", (ev) => {
+        const method = ev.data[ev.curveNumber].legendgroup;
+        if (lastToggled === method) toggle(method);
+        lastToggled = null;
+        const others = lastCurves.methods.map((m) => m.method).filter((n) => n !== method);
+        const alone = others.every((n) => state.hidden.has(n)) && !state.hidden.has(method);
+        state.hidden = alone ? new Set() : new Set(others);
+        redraw();
+        return false;
+      });
+    }
     curvesNotes.replaceChildren(...c.notes.map((n) => el("li", {}, n)));
   }
 
@@ -290,24 +398,36 @@ function experimentView(root, id) {
   }
 
   function renderHeatmap(h) {
+    // one panel per method on a grid of at most HEAT_COLUMNS columns, laid out in pixels: each panel has its title
+    // above it and its tick labels and axis title below it, so no title touches another (8 panels side by side were
+    // 75 px wide at 1400 px, narrower than their titles)
     const n = h.methods.length;
+    const cols = Math.max(1, Math.min(n, HEAT_COLUMNS)), rows = Math.max(1, Math.ceil(n / cols));
+    const TITLE = 26, PANEL = n > cols ? 190 : 250, BELOW = 58; // px: title, panel, x tick labels + x title
+    const margin = { l: 70, r: 20, t: 30, b: 4 }; // t: room for the mode bar above the colour bar's title
+    const inner = rows * (TITLE + PANEL + BELOW);
     const traces = [];
-    const layout = { margin: { l: 60, r: 20, t: 30, b: 50 }, height: 340, annotations: [],
+    const layout = { margin, height: inner + margin.t + margin.b, annotations: [],
       coloraxis: { cmin: h.scale.min, cmax: h.scale.max, colorscale: /violation|mse/.test(h.metric) ? "Magma" : "Viridis",
-        reversescale: /violation|mse/.test(h.metric), colorbar: { title: { text: h.metric.replace(/_/g, " ") } } } };
-    const gap = 0.06;
-    const width = (0.92 - gap * (n - 1)) / Math.max(n, 1);
+        reversescale: /violation|mse/.test(h.metric), colorbar: { title: { text: h.metric.replace(/_/g, " ") }, len: Math.min(1, 320 / inner), y: 1, yanchor: "top" } } };
+    const gap = 0.05, right = 0.9; // the colour bar sits right of 0.9
+    const width = (right - gap * (cols - 1)) / cols;
+    const xTitle = `${h.x.name}${h.x.unit ? " (" + h.x.unit + ")" : ""}`, yTitle = `${h.y.name}${h.y.unit ? " (" + h.y.unit + ")" : ""}`;
     h.methods.forEach((m, i) => {
       const suffix = i === 0 ? "" : String(i + 1);
-      const x0 = i * (width + gap);
-      layout[`xaxis${suffix}`] = { domain: [x0, x0 + width], title: { text: `${h.x.name}${h.x.unit ? " (" + h.x.unit + ")" : ""}` },
-        type: "category", anchor: `y${suffix}` };
-      layout[`yaxis${suffix}`] = { title: { text: i === 0 ? `${h.y.name}${h.y.unit ? " (" + h.y.unit + ")" : ""}` : "" }, type: "category", anchor: `x${suffix}` };
-      layout.annotations.push({ text: `<b>${m.method}</b>`, x: x0 + width / 2, y: 1.08, xref: "paper", yref: "paper", showarrow: false, font: { color: color(m.method) } });
+      const row = Math.floor(i / cols), col = i % cols;
+      const x0 = col * (width + gap);
+      const top = row * (TITLE + PANEL + BELOW) + TITLE, bottom = top + PANEL; // px from the top of the plot area
+      layout[`xaxis${suffix}`] = { domain: [x0, x0 + width], title: { text: xTitle, standoff: 4 }, type: "category", anchor: `y${suffix}` };
+      layout[`yaxis${suffix}`] = { domain: [1 - bottom / inner, 1 - top / inner], title: { text: col === 0 ? yTitle : "" },
+        type: "category", anchor: `x${suffix}` };
+      layout.annotations.push({ text: `<b>${m.method}</b>`, x: x0 + width / 2, y: 1 - (top - 4) / inner, xref: "paper", yref: "paper",
+        xanchor: "center", yanchor: "bottom", showarrow: false, font: { color: color(m.method) }, name: `title ${m.method}` });
       traces.push({ type: "heatmap", z: m.mean, x: h.x.values.map((v) => fmt(v)), y: h.y.values.map((v) => fmt(v)), coloraxis: "coloraxis",
         xaxis: `x${suffix}`, yaxis: `y${suffix}`, customdata: m.n, name: m.method, xgap: 1, ygap: 1,
         hovertemplate: `${h.x.name}=%{x}<br>${h.y.name}=%{y}<br>mean %{z:.4g}<br>n=%{customdata}<extra>${m.method}</extra>` });
     });
+    heatPlot.style.height = `${layout.height}px`;
     Plotly.react(heatPlot, traces, layout, { displaylogo: false, responsive: true });
     const fixed = Object.entries(h.fixed).map(([k, v]) => `${k}=${fmt(v)}`).join(", ");
     heatInfo.textContent = `${h.env}: per cell, the mean over seeds of each seed's mean in the cell; one colour scale for all methods` +
@@ -315,24 +435,61 @@ function experimentView(root, id) {
   }
 
   function renderModelError(me) {
-    const hasValue = (m, p) => Object.values(m.phases[p] || {}).some((s) => s.n > 0);
-    const phases = PHASES.filter((p) => me.methods.some((m) => hasValue(m, p)));
-    const traces = [];
-    for (const [name, opacity] of [["mse_safe", 1.0], ["mse_unsafe", 0.55]]) {
-      const xs = [], ys = [], up = [], down = [], cols = [];
-      for (const phase of phases) for (const m of me.methods) {
-        const s = (m.phases[phase] || {})[name];
-        const ok = s && s.ci_high !== null && s.mean !== null;
-        xs.push(`${m.method} · ${phase}`); ys.push(s ? s.mean : null); cols.push(color(m.method));
-        up.push(ok ? s.ci_high - s.mean : 0);
-        down.push(ok ? s.mean - Math.max(0, s.ci_low) : 0); // an MSE is never negative
-      }
-      traces.push({ type: "bar", name: name === "mse_safe" ? "safe" : "unsafe", x: xs, y: ys, opacity,
-        marker: { color: cols, pattern: { shape: name === "mse_safe" ? "" : "/" } },
-        error_y: { type: "data", array: up, arrayminus: down, visible: true } });
+    // one panel per phase, methods as rows (their names read horizontally), a log axis shared by the panels: one
+    // method's error near 5.7e3 (whiskers to 2e4) flattened every other bar to zero on a linear axis
+    const hasValue = (m, p) => Object.values(m.phases[p] || {}).some((s) => s.n > 0 && s.mean !== null && s.mean > 0);
+    const phases = ["pretrain", "adapt", "eval"].filter((p) => me.methods.some((m) => hasValue(m, p)));
+    const noModel = new Set(me.methods.filter((m) => !phases.some((p) => hasValue(m, p))).map((m) => m.method));
+    const label = (m) => (noModel.has(m.method) ? `${m.method} (no model)` : m.method) + (me.methods.some((o) => o.env !== m.env) ? ` (${m.env})` : "");
+    const names = me.methods.map(label);
+    const KINDS = [["mse_safe", "safe", 1.0, ""], ["mse_unsafe", "unsafe", 0.55, "/"]];
+    let least = Infinity, most = 0;
+    for (const m of me.methods) for (const p of phases) for (const [k] of KINDS) {
+      const s = (m.phases[p] || {})[k];
+      if (!s || s.mean === null || !(s.mean > 0)) continue;
+      least = Math.min(least, s.mean, s.ci_low !== null && s.ci_low > 0 ? s.ci_low : Infinity);
+      most = Math.max(most, s.mean, s.ci_high !== null ? s.ci_high : 0);
     }
-    Plotly.react(errorPlot, traces, { barmode: "group", height: 320, margin: { l: 60, r: 20, t: 10, b: 80 },
-      yaxis: { title: { text: "one-step MSE" } }, legend: { orientation: "h", y: 1.1 } }, { displaylogo: false, responsive: true });
+    if (!phases.length) {
+      Plotly.purge(errorPlot);
+      errorNote.textContent = "no one-step model error stored yet";
+      return;
+    }
+    const floor = least / 3, ceiling = most * 1.5; // the axis, in data units: a whisker at the floor reaches 0 or below
+    const traces = [];
+    const gap = 0.04, width = (1 - gap * (phases.length - 1)) / phases.length;
+    const rowPx = 30;
+    const layout = { barmode: "group", height: 110 + rowPx * names.length, margin: { l: 10, r: 20, t: 56, b: 48 }, annotations: [],
+      legend: { orientation: "h", x: 1, xanchor: "right", y: 1, yanchor: "bottom" }, bargap: 0.25 };
+    phases.forEach((phase, i) => {
+      const suffix = i === 0 ? "" : String(i + 1);
+      const x0 = i * (width + gap);
+      layout[`xaxis${suffix}`] = { domain: [x0, x0 + width], type: "log", range: [Math.log10(floor), Math.log10(ceiling)],
+        title: { text: "one-step MSE (log)", standoff: 4 }, anchor: `y${suffix}`, exponentformat: "power" };
+      layout[`yaxis${suffix}`] = { type: "category", categoryorder: "array", categoryarray: names, autorange: "reversed",
+        showticklabels: i === 0, automargin: true, anchor: `x${suffix}` };
+      layout.annotations.push({ text: `<b>${phase}</b>`, x: x0, y: 1, xref: "paper", yref: "paper", xanchor: "left", yanchor: "bottom",
+        showarrow: false, name: `title ${phase}` });
+      for (const [key, kind, opacity, shape] of KINDS) {
+        const xs = [], ys = [], plus = [], minus = [], cols = [];
+        for (const m of me.methods) {
+          const s = (m.phases[phase] || {})[key];
+          const ok = s && s.mean !== null && s.mean > 0;
+          xs.push(ok ? s.mean : null); ys.push(label(m)); cols.push(color(m.method));
+          plus.push(ok && s.ci_high !== null ? s.ci_high - s.mean : 0);
+          minus.push(ok && s.ci_low !== null ? s.mean - (s.ci_low > 0 ? s.ci_low : floor) : 0); // an MSE is never negative
+        }
+        traces.push({ type: "bar", orientation: "h", name: kind, legendgroup: kind, showlegend: i === 0, x: xs, y: ys, opacity,
+          xaxis: `x${suffix}`, yaxis: `y${suffix}`, marker: { color: cols, pattern: { shape } },
+          error_x: { type: "data", array: plus, arrayminus: minus, visible: true, thickness: 1.2, width: 3 },
+          hovertemplate: `%{y} · ${phase} · ${kind}: %{x:.4g}<extra></extra>` });
+      }
+    });
+    errorPlot.style.height = `${layout.height}px`;
+    Plotly.react(errorPlot, traces, layout, { displaylogo: false, responsive: true });
+    errorNote.textContent = "mean across seeds of each seed's mean one-step MSE, whiskers: 95% Student-t interval; "
+      + "a whisker that runs to the left edge: the interval reaches 0 or below."
+      + (noModel.size ? ` No model, so no error: ${[...noModel].join(", ")}.` : "");
   }
 
   function renderJobs(jobs) {
