@@ -6,6 +6,12 @@ is Debian's ``chromium`` driven by Selenium through the system ``chromedriver``;
 network is closed, so plotly.js must come from the service itself.
 
 Set ``CASRL_DASHBOARD_SCREENSHOT=docs/img/dashboard.png`` to keep the screenshot.
+
+The committed 8-method study (``docs/data/study/cartpole``, imported as ``casrl import``
+does) is read at 1400 px too: every chart's labels inside the chart, no two of its texts
+overlapping, every method drawn, and the summary's cells the same strings as
+``summary.md`` and the terminal's table.  Set
+``CASRL_DASHBOARD_STUDY_SCREENSHOT=docs/img/dashboard-study.png`` to keep that page.
 """
 
 from __future__ import annotations
@@ -18,17 +24,27 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+import contextlib
+import io
+import json
+import random
+
 import httpx
 import pytest
 import redis
 import uvicorn
+from rich.console import Console
 
 from casrl.registry import available_envs, available_methods
 from service.api.app import create_app
 from service.core.settings import Settings
 from service.core import db as dbmod
 from service.core.db import migrate
+from service.cli.tables import summary_table
+from service.core.db import Database
 from service.results.palette import color
+from service.results.summary_table import cell
+from service.results.transfer import import_export
 from svc_helpers import ROOT, TINY, make_settings, require_or_skip, settings_env, start_worker, stop_process, wait_until, free_port
 
 pytestmark = pytest.mark.timeout(180)
@@ -49,6 +65,36 @@ SPEC = {
 
 
 
+STUDY = ROOT / "docs" / "data" / "study" / "cartpole"
+
+
+@contextlib.contextmanager
+def serving(settings: Settings) -> Iterator[str]:
+    """The API on a free port in this process (uvicorn in a thread); yields its URL."""
+    port = free_port()
+    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
+                                        timeout_graceful_shutdown=1))
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    try:
+        wait_until(lambda: srv.started, timeout=20, what="uvicorn")
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        srv.should_exit = True
+        thread.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory: pytest.TempPathFactory, redis_run_url: str) -> Iterator[tuple[str, str]]:
+    """(API URL, experiment id) of the committed 8-method cart-pole study, imported into a fresh store."""
+    tmp = tmp_path_factory.mktemp("study")
+    url = f"sqlite:///{tmp / 'casrl.db'}"
+    migrate(dbmod.get_engine(url))
+    result = import_export(Database.from_url(url), STUDY)
+    with serving(make_settings(tmp, url, redis_run_url)) as api:
+        yield api, result.experiment_id
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory: pytest.TempPathFactory, redis_run_url: str) -> Iterator[tuple[str, str, Settings]]:
     """(API URL, experiment id, settings) of a smoke experiment that real workers finished."""
@@ -59,24 +105,16 @@ def finished(tmp_path_factory: pytest.TempPathFactory, redis_run_url: str) -> It
     url = f"sqlite:///{tmp / 'casrl.db'}"
     migrate(dbmod.get_engine(url))
     settings = make_settings(tmp, url, REDIS_URL)
-    port = free_port()
-    srv = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
-                                        timeout_graceful_shutdown=1))
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    wait_until(lambda: srv.started, timeout=20, what="uvicorn")
-    api = f"http://127.0.0.1:{port}"
     try:
-        exp = httpx.post(f"{api}/experiments", json=SPEC, timeout=60).json()
-        worker = start_worker(settings, "--burst")
-        assert worker.wait(timeout=150) == 0, stop_process(worker)
-        stop_process(worker)
-        status = httpx.get(f"{api}/experiments/{exp['id']}").json()["progress"]
-        assert status["status"] == "finished", status
-        yield api, exp["id"], settings
+        with serving(settings) as api:
+            exp = httpx.post(f"{api}/experiments", json=SPEC, timeout=60).json()
+            worker = start_worker(settings, "--burst")
+            assert worker.wait(timeout=150) == 0, stop_process(worker)
+            stop_process(worker)
+            status = httpx.get(f"{api}/experiments/{exp['id']}").json()["progress"]
+            assert status["status"] == "finished", status
+            yield api, exp["id"], settings
     finally:
-        srv.should_exit = True
-        thread.join(timeout=10)
         client.flushdb()
 
 
@@ -108,6 +146,18 @@ def test_report_saves_every_figure(finished: tuple[str, str, Settings], tmp_path
     missing = subprocess.run([sys.executable, "-m", "service.cli", "report", "exp_0000000000000000", "--out", str(tmp_path / "x")],
                              cwd=ROOT, env=settings_env(settings, CASRL_API_URL=api), capture_output=True, text=True, timeout=60)
     assert missing.returncode == 1 and "404" in missing.stderr
+
+
+def test_report_from_the_store_says_nothing_but_its_files(finished: tuple[str, str, Settings], tmp_path: Path) -> None:
+    """``casrl report --store`` (the README's rebuild command) prints its files and no warning (it printed 11)."""
+    _, exp_id, settings = finished
+    out = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "report", exp_id, "--store", "--out", str(out)], cwd=ROOT,
+                          env=settings_env(settings), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    files = proc.stdout.splitlines()
+    assert "Warning" not in proc.stderr and proc.stderr.strip().splitlines() == [f"{len(files)} files in {out}"], proc.stderr
+    assert len(files) == 17  # 5 JSON answers, 2 tables, 5 figures in 2 formats
 
 
 def _browser(profile: Path):  # type: ignore[no-untyped-def]
@@ -190,6 +240,173 @@ def test_dashboard_in_headless_chromium(finished: tuple[str, str, Settings], tmp
         wait.until(lambda d: "dashboard-waiting" in d.find_element(By.TAG_NAME, "h1").text)
         left = wait.until(lambda d: [e.text for e in d.find_elements(By.ID, "cost-left") if e.text.startswith("2 unfinished")])
         assert left[0].startswith("2 unfinished jobs: 2 without an estimate (no finished job of their method yet)"), left
+        errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+        assert errors == [], errors
+    finally:
+        driver.quit()
+
+
+# ------------------------------------------------------------------ the committed study at 1400 px
+
+#: every text of a chart, with its box and what kind of text it is
+CHART_TEXTS = """
+const gd = document.getElementById(arguments[0]);
+const box = gd.getBoundingClientRect();
+const texts = [];
+for (const t of gd.querySelectorAll('.main-svg text')) {
+  const r = t.getBoundingClientRect();
+  const style = getComputedStyle(t);
+  if (!t.textContent.trim() || r.width === 0 || r.height === 0 || style.display === 'none' || style.visibility === 'hidden'
+      || Number(style.opacity) === 0) continue;
+  const tick = t.closest('g[class$="tick"]'); // xtick, x2tick, ytick, ... (a colour bar's too)
+  texts.push({text: t.textContent, left: r.left, right: r.right, top: r.top, bottom: r.bottom,
+              kind: tick ? 'tick' : t.closest('.legend') ? 'legend' : t.closest('.annotation') ? 'annotation'
+                  : t.closest('.colorbar') ? 'colorbar' : 'title'});
+}
+return {box: {left: box.left, right: box.right, top: box.top, bottom: box.bottom}, texts};
+"""
+
+
+#: px that two texts other than tick labels keep between them: titles closer than this touch (the 8 heatmap
+#: titles side by side were 7 px apart at 1400 px), where tick labels only must not overlap
+TITLE_GAP = 8.0
+
+
+def _overlap(a: dict, b: dict) -> bool:
+    gap = TITLE_GAP if a["kind"] != "tick" and b["kind"] != "tick" else -0.5
+    return (min(a["right"], b["right"]) - max(a["left"], b["left"]) > -gap
+            and min(a["bottom"], b["bottom"]) - max(a["top"], b["top"]) > -gap)
+
+
+def _check_chart(driver, plot_id: str) -> list[dict]:  # type: ignore[no-untyped-def]
+    """Every text of the chart inside the chart's box, no two overlapping, titles :data:`TITLE_GAP` apart; returns the texts."""
+    got = driver.execute_script(CHART_TEXTS, plot_id)
+    box, texts = got["box"], got["texts"]
+    assert texts, plot_id
+    clipped = [t["text"] for t in texts if t["left"] < box["left"] - 1 or t["right"] > box["right"] + 1
+               or t["top"] < box["top"] - 1 or t["bottom"] > box["bottom"] + 1]
+    assert clipped == [], (plot_id, clipped, box)
+    touching = [(a["text"], b["text"]) for i, a in enumerate(texts) for b in texts[i + 1:] if _overlap(a, b)]
+    assert touching == [], (plot_id, touching)
+    return texts
+
+
+def _table_cells(text: str, method: str) -> list[str]:
+    """The cells of ``method``'s row of a rendered table (markdown ``|`` or rich's ``│``)."""
+    sep = "│" if "│" in text else "|"
+    row = next(line for line in text.splitlines() if f"{sep} {method} " in line)
+    return [c.strip() for c in row.strip().strip(sep).split(sep)]
+
+
+def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> None:
+    """The committed 8-method study: one statistic in the three renderings, and every chart readable at 1400 px."""
+    if CHROMIUM is None or CHROMEDRIVER is None:
+        require_or_skip("needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    api, exp_id = study
+    summary = httpx.get(f"{api}/experiments/{exp_id}/summary", timeout=60).json()
+    methods = [m["method"] for m in summary["methods"]]
+    assert len(methods) == 8
+    markdown = httpx.get(f"{api}/experiments/{exp_id}/summary.md", timeout=60).text
+    terminal = io.StringIO()
+    Console(file=terminal, width=10_000).print(summary_table(summary))
+
+    profile = tmp_path / "profile"
+    profile.mkdir()
+    driver = _browser(profile)
+    try:
+        wait = WebDriverWait(driver, 60)
+        driver.get(f"{api}/#/experiments/{exp_id}")
+        ready = """const ids = ['curves-plot', 'heatmap-plot', 'model-error-plot'];
+                   return ids.every(i => { const e = document.getElementById(i); return e && e.data && e._fullLayout; })
+                          && document.querySelectorAll('#summary tbody tr').length === 8"""
+        wait.until(lambda d: d.execute_script(ready))
+
+        # one statistic: the dashboard's cells are summary.md's and the terminal's, character for character
+        for method in methods:
+            shown = [td.text for td in driver.find_elements(By.CSS_SELECTOR, f'#summary tr[data-method="{method}"] td[data-stat]')]
+            assert shown == _table_cells(markdown, method)[3:8] == _table_cells(terminal.getvalue(), method)[5:10], method
+        headers = [th.text for th in driver.find_elements(By.CSS_SELECTOR, "#summary thead th")][2:]
+        assert headers == _table_cells(markdown, "method")[3:8]  # the window in the headers: "adaptive return, last 10 %"
+        caption = driver.find_element(By.ID, "summary-caption").text
+        assert "mean [95 % Student-t interval] (n seeds)" in caption and "last 10 %" in caption
+        # the JavaScript copy of the rule, on values that stress it (exact ties, narrow intervals, percent)
+        rng = random.Random(7)
+        cases = []
+        for _ in range(3000):
+            scale = 10 ** rng.uniform(-5, 4)
+            mean = round(rng.gauss(0, 1) * scale, rng.randint(0, 6)) if rng.random() < 0.4 else rng.gauss(0, 1) * scale
+            half = 0.0 if rng.random() < 0.1 else abs(rng.gauss(0, 1)) * scale * 10 ** rng.uniform(-3, 1)
+            stat = {"n": rng.randint(1, 5), "mean": mean, "ci_low": mean - half, "ci_high": mean + half}
+            if rng.random() < 0.2:
+                stat["ci_low"] = stat["ci_high"] = None
+            cases.append([stat, rng.random() < 0.5])
+        cases += [[{"n": 2, "mean": x, "ci_low": x - 0.05, "ci_high": x + 0.05}, p] for x in (0.125, 2.5, -2.5, 11.25, -0.0) for p in (0, 1)]
+        js = driver.execute_script("return arguments[0].map(([s, p]) => summaryCell(s, p))", cases)
+        assert js == [cell(s, bool(p)) for s, p in cases]
+
+        # curves: 8 methods start smoothed (rolling mean of 5) and without bands; each one drawn and in the legend
+        curves = driver.execute_script("""const c = document.getElementById('curves-plot');
+            return {lines: c.data.filter(t => t.fill !== 'toself').map(t => [t.legendgroup, t.visible, t.y.filter(v => v !== null).length]),
+                    bands: c.data.filter(t => t.fill === 'toself').length, smooth: document.getElementById('curve-smooth').value,
+                    legend: [...c.querySelectorAll('.legend .traces')].map(e => e.textContent),
+                    drawn: [...c.querySelectorAll('.scatterlayer .trace .js-line')].filter(p => (p.getAttribute('d') || '').length > 10).length}""")
+        assert sorted(g for g, _, _ in curves["lines"]) == sorted(methods) and all(v is True and k > 0 for _, v, k in curves["lines"])
+        assert curves["smooth"] == "5" and curves["bands"] == 0 and curves["drawn"] == 8, curves
+        assert all(any(t.startswith(f"{m} (") for t in curves["legend"]) for m in methods), curves["legend"]
+        _check_chart(driver, "curves-plot")
+        # the legend switches a method off and on again
+        visible = "return document.getElementById('curves-plot').data.filter(t => t.legendgroup === 'pets' && t.fill !== 'toself')[0].visible"
+        toggle = next(e for e in driver.find_elements(By.CSS_SELECTOR, "#curves-plot .legend .traces")
+                      if e.text.startswith("pets (")).find_element(By.CSS_SELECTOR, ".legendtoggle")
+        toggle.click()
+        wait.until(lambda d: d.execute_script(visible) == "legendonly")
+        driver.execute_script("return new Promise(r => setTimeout(r, 700))")  # not a double-click
+        toggle = next(e for e in driver.find_elements(By.CSS_SELECTOR, "#curves-plot .legend .traces")
+                      if e.text.startswith("pets (")).find_element(By.CSS_SELECTOR, ".legendtoggle")
+        toggle.click()
+        wait.until(lambda d: d.execute_script(visible) is True)
+        # no smoothing: the curve is the served mean again
+        driver.find_element(By.CSS_SELECTOR, '#curve-smooth option[value="1"]').click()
+        raw = httpx.get(f"{api}/experiments/{exp_id}/curves", params={"metric": "return", "phase": "adapt"}, timeout=60).json()
+        served = {m["method"]: m["mean"] for m in raw["methods"]}["casrl"]
+        wait.until(lambda d: d.execute_script(
+            "return document.getElementById('curves-plot').data.filter(t => t.legendgroup === 'casrl' && t.fill !== 'toself')[0].y") == served)
+        driver.find_element(By.CSS_SELECTOR, '#curve-smooth option[value="5"]').click()
+
+        # the evaluation grid: one panel per method, titles apart (8 side by side overlapped)
+        heat = _check_chart(driver, "heatmap-plot")
+        titles = [t for t in heat if t["kind"] == "annotation"]
+        assert sorted(t["text"] for t in titles) == sorted(methods)
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#heatmap-plot .hm")) == 8
+
+        # model error: a log axis, every method named, every stored value a visible bar
+        error = _check_chart(driver, "model-error-plot")
+        me = driver.execute_script("""const e = document.getElementById('model-error-plot');
+            return {types: Object.keys(e._fullLayout).filter(k => /^xaxis[0-9]*$/.test(k)).map(k => e._fullLayout[k].type),
+                    values: e.data.flatMap(t => t.x).filter(v => v !== null).length,
+                    bars: [...e.querySelectorAll('.barlayer .point path')].filter(p => p.getBoundingClientRect().width >= 2).length}""")
+        assert me["types"] and set(me["types"]) == {"log"}, me
+        assert me["values"] > 0 and me["bars"] == me["values"], me
+        labels = {t["text"] for t in error if t["kind"] == "tick"}
+        assert {m if m != "pcpo" else "pcpo (no model)" for m in methods} <= labels, labels
+        assert "No model, so no error: pcpo." in driver.find_element(By.ID, "model-error-note").text
+
+        height = driver.execute_script(
+            "return Math.ceil(document.querySelector('main').getBoundingClientRect().bottom + window.outerHeight - window.innerHeight)")
+        driver.set_window_size(1400, min(6000, int(height) + 16))
+        driver.execute_script("document.activeElement.blur(); return new Promise(r => setTimeout(r, 500))")  # no focus ring
+        for plot in ("curves-plot", "heatmap-plot", "model-error-plot"):
+            _check_chart(driver, plot)  # at the final size too
+        shot = tmp_path / "dashboard-study.png"
+        driver.save_screenshot(str(shot))
+        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        keep = os.environ.get("CASRL_DASHBOARD_STUDY_SCREENSHOT")
+        if keep:
+            Path(keep).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(shot, keep)
         errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
         assert errors == [], errors
     finally:
