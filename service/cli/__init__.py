@@ -19,6 +19,7 @@ import httpx
 
 from service.cli import services, experiments, jobs, reports, transfer  # noqa: F401, I001 - they register their commands, in help order
 from service.cli.app import app
+from service.cli.client import ApiError
 
 SERVICE_COMMANDS = {"serve", "worker", "submit", "status", "promote", "cancel", "up", "report", "export", "import"}
 
@@ -62,4 +63,9 @@ def main(argv: list[str] | None = None) -> None:
         from service.cli.app import console
 
         console.print(unreachable_message(first, exc), markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except ApiError as exc:  # the API answered with an error a command did not handle (an unknown id): its message
+        from service.cli.app import console
+
+        console.print(f"casrl {first}: {exc}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(1)

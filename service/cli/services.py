@@ -99,9 +99,14 @@ def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
     console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
     own = settings.data_dir != Settings().data_dir
     env = f"CASRL_DATA_DIR={settings.data_dir} " if own else ""
+    # the commands as they must be typed again: this stack's data dir and, off the default port, its port and URL
+    default_url = Settings().api_url.rstrip("/")
+    port = api_url.rsplit(":", 1)[-1]
+    again = "casrl up" + (f" --data-dir {settings.data_dir}" if own else "") + ("" if api_url == default_url else f" --port {port}")
+    status_cmd = f"casrl status {exp_id}" + ("" if api_url == default_url else f" --api-url {api_url}")
     console.print(
         f"look at it again: {env}casrl report {exp_id} --store --out report (figures, summary, claims; no server needed);\n"
-        f"  with the stack up ({'casrl up --data-dir ' + str(settings.data_dir) if own else 'casrl up'}): casrl status {exp_id}, "
+        f"  with the stack up ({again}): {status_cmd}, "
         f"{api_url}/#/experiments/{exp_id} (dashboard), {api_url}/experiments/{exp_id}/summary"
     )
     return 0 if final["progress"]["status"] == "finished" else 1

@@ -146,6 +146,11 @@ def test_report_saves_every_figure(finished: tuple[str, str, Settings], tmp_path
     missing = subprocess.run([sys.executable, "-m", "service.cli", "report", "exp_0000000000000000", "--out", str(tmp_path / "x")],
                              cwd=ROOT, env=settings_env(settings, CASRL_API_URL=api), capture_output=True, text=True, timeout=60)
     assert missing.returncode == 1 and "404" in missing.stderr
+    # an id the API does not know: its one-line message, no traceback
+    status = subprocess.run([sys.executable, "-m", "service.cli", "status", "exp_0000000000000000"], cwd=ROOT,
+                            env=settings_env(settings, CASRL_API_URL=api), capture_output=True, text=True, timeout=60)
+    assert status.returncode == 1 and status.stderr.strip().splitlines() == [
+        "casrl status: HTTP 404: no experiment exp_0000000000000000"], status.stderr
 
 
 def test_report_from_the_store_says_nothing_but_its_files(finished: tuple[str, str, Settings], tmp_path: Path) -> None:
