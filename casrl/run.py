@@ -166,7 +166,8 @@ def run(
 
     With a ``pretrain_cache``, a run that starts from scratch reuses the pre-training of an
     earlier run with the same pre-training (:mod:`casrl.pretrain_cache`), or leaves its own
-    there for the next; the summary's ``pretrain_cache`` says which entry and whether it hit.
+    there for the next; the summary's ``pretrain_cache_key`` and ``pretrain_cache_hit`` say which
+    entry and whether it hit.
 
     Raises :class:`RunStopped` when ``should_stop`` fires and ``FloatingPointError`` on a
     non-finite loss.  Returns a small summary (per-phase mean return and violation rate).
@@ -249,7 +250,9 @@ def run(
     return {
         "episodes": len(schedule),
         "resumed_from": resumed_from,
-        "pretrain_cache": cache,
+        # flat values: the service stores a run's non-per-phase summary keys on the job row
+        "pretrain_cache_key": cache["key"] if cache else None,
+        "pretrain_cache_hit": cache["hit"] if cache else None,
         **{
             phase: {"episodes": len(rows), "return": mean(rows, "return"), "violation_rate": mean(rows, "violation_rate")}
             for phase, rows in summary.items()

@@ -25,16 +25,16 @@ def test_a_variant_started_from_another_variants_pretraining_computes_the_same_n
     fresh, _ = _run("casrl-no-prior")
     cache = MemoryPretrainCache()
     _, first = _run("casrl", cache)
-    assert first["pretrain_cache"]["hit"] is False and len(cache.blobs) == 1
+    assert first["pretrain_cache_hit"] is False and len(cache.blobs) == 1
     reused, second = _run("casrl-no-prior", cache)
-    assert second["pretrain_cache"] == {"key": first["pretrain_cache"]["key"], "hit": True}
+    assert second["pretrain_cache_hit"] and second["pretrain_cache_key"] == first["pretrain_cache_key"]
     assert_same_numbers(reused, fresh)  # every metric of every phase, g_0's training after the cache included
     pre = [r for r in reused if r["phase"] == "pretrain"]
     assert pre and all(r["metrics"][m] == 0.0 for r in pre for m in TIMING_METRICS)  # no compute was spent on them
     # PETS pre-trains the same way where the planner's rows are the same (sampled propagation)
     pets_fresh, _ = _run("pets")
     pets, third = _run("pets", cache)
-    assert third["pretrain_cache"]["hit"] and len(cache.blobs) == 1
+    assert third["pretrain_cache_hit"] and len(cache.blobs) == 1
     assert_same_numbers(pets, pets_fresh)
 
 
@@ -44,10 +44,10 @@ def test_pretraining_with_other_planner_rows_is_another_entry() -> None:
     cache = MemoryPretrainCache()
     _, a = _run("casrl", cache, **MEMBER_MEAN)
     _, b = _run("pets", cache, **MEMBER_MEAN)
-    assert not b["pretrain_cache"]["hit"] and a["pretrain_cache"]["key"] != b["pretrain_cache"]["key"]
+    assert not b["pretrain_cache_hit"] and a["pretrain_cache_key"] != b["pretrain_cache_key"]
     # and a change to pre-training itself is another entry
     _, c = _run("casrl", cache, **MEMBER_MEAN, **{"pretrain.random_episodes": 1})
-    assert not c["pretrain_cache"]["hit"] and len(cache.blobs) == 3
+    assert not c["pretrain_cache_hit"] and len(cache.blobs) == 3
 
 
 def test_a_damaged_entry_is_ignored_and_a_cached_run_resumes_exactly(tmp_path: Path) -> None:
@@ -58,7 +58,7 @@ def test_a_damaged_entry_is_ignored_and_a_cached_run_resumes_exactly(tmp_path: P
     blob[-100] ^= 0xFF
     entry.write_bytes(bytes(blob))
     again, out = _run("casrl", cache)
-    assert out["pretrain_cache"]["hit"] is False  # the checksum fails: pre-trained afresh, same numbers
+    assert out["pretrain_cache_hit"] is False  # the checksum fails: pre-trained afresh, same numbers
     assert_same_numbers(again, fresh)
     # a fresh cache entry, then a run that hits it, stops, and resumes from its checkpoint
     cache = MemoryPretrainCache()
@@ -69,5 +69,5 @@ def test_a_damaged_entry_is_ignored_and_a_cached_run_resumes_exactly(tmp_path: P
     resumed = MemoryCheckpointStore()
     resumed.blobs = {n_pre + 1: store.blobs[n_pre + 1]}
     rest, out = _run("casrl", cache, store=resumed)
-    assert out["pretrain_cache"] is None and out["resumed_from"] == n_pre + 1  # a resumed run does not consult it
+    assert out["pretrain_cache_key"] is None and out["resumed_from"] == n_pre + 1  # a resumed run does not consult it
     assert_same_numbers(rest, hit[n_pre + 1:])

@@ -27,6 +27,8 @@ written.
 
 from __future__ import annotations
 
+import inspect
+
 import importlib
 import logging
 import os
@@ -40,6 +42,7 @@ from casrl.run import RunStopped
 from service.core import jobs as transitions
 from service.core import queries
 from service.core.artifacts import open_store
+from service.core.pretrain_cache import ArtifactPretrainCache
 from service.core.checkpoints import CoveredCheckpoints, FsspecCheckpointStore, event_recorder
 from service.core.db import Database, describe, patiently, transient
 from service.core.fencing import Superseded, is_current
@@ -204,7 +207,11 @@ def _execute(
             stop=stop,
         )
         runner = load_runner(settings.runner)
-        summary = runner(spec, sink, store, resume=True, should_stop=stop, on_episode=beat.on_episode)
+        extra: dict[str, Any] = {}
+        if settings.pretrain_cache and "pretrain_cache" in inspect.signature(runner).parameters:
+            # the stored summary names the entry the job started from (pretrain_cache: key, hit)
+            extra["pretrain_cache"] = ArtifactPretrainCache(open_store(settings.resolved_artifact_url, settings.artifact_options))
+        summary = runner(spec, sink, store, resume=True, should_stop=stop, on_episode=beat.on_episode, **extra)
     except RunStopped:
         beat.halt()
         return _stopped(db, settings, job_id, attempt, stop.reason or "stopped")

@@ -62,6 +62,10 @@ class Settings(BaseSettings):
     heartbeat_s: float = Field(5.0, gt=0, description="how often a running job writes jobs.heartbeat_at")
     control_poll_s: float = Field(1.0, gt=0, description="how often a running job looks for a cancel request")
     reaper_timeout_s: float = Field(30.0, gt=0, description="a running job whose heartbeat is older is lost")
+    pretrain_cache: bool = Field(
+        True, description="workers reuse a seed's pre-training across jobs whose pre-training settings agree "
+        "(CASRL_PRETRAIN_CACHE; entries under the artifact root's pretrain/)"
+    )
     feasible_min: float = Field(
         100.0, ge=0, description="the least oracle return of a feasible episode: below it, returns are not read "
         "against the ceiling (CASRL_FEASIBLE_MIN; requests may override it with ?feasible_min=)"
