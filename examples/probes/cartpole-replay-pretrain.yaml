@@ -1,7 +1,7 @@
 # The method probe (docs/probes.md): CASRL replay-pretrain against the oracle, 3 seeds, 6 adaptive episodes,
-# evaluation on the 4 cells at l = 0.6 with p_m, c_m in {0.2, 1.0}. Pre-training is cached per seed
+# evaluation on the 3 cells at l = c_m = 0.6 with p_m in {0.2, 0.6, 1.0}. Pre-training is cached per seed
 # (CASRL_PRETRAIN_CACHE), so every variant after the first at a seed starts at its first adaptive episode.
-name: probe-cartpole-replay-pretrain
+name: probe-b1-cartpole-replay-pretrain
 env: cartpole
 methods:
   - name: casrl
@@ -11,6 +11,6 @@ seeds: 3
 preset: study
 overrides:
   adapt_episodes: 6
-grid: {size: {l: 1, p_m: 2, c_m: 2}, episodes_per_cell: 1}
+grid: {size: {l: 1, p_m: 3, c_m: 1}, episodes_per_cell: 1}   # l = c_m = 0.6, p_m in {0.2, 0.6, 1.0}
 resources: {device: cpu, threads: 1}
 priority: normal

@@ -1,0 +1,67 @@
+"""Two probe experiments (one variant each) compared by seed, with the service's own statistics.
+
+    python bench/probe_compare.py BASE VARIANT [--method casrl] [--database-url URL] [--alpha 0.1] [--max-violation 0.02]
+
+``BASE`` and ``VARIANT`` are experiment ids in one store (``DATABASE_URL``, or the local
+``casrl-data`` one).  For ``--method`` in each, the per-seed statistics come from
+``service.results.summary.seed_stats`` (the definitions ``/summary`` serves: normalized
+returns over the feasible episodes of each seed, read against that experiment's own
+oracle jobs), and each is compared by the paired t-test over the seeds both finished.
+The last line is JSON, with the decision rule of docs/probes.md applied: adopt when the
+paired normalized evaluation return is higher at p < alpha over >= 3 seeds and the
+variant's evaluation violation rate is <= max-violation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from service.core.db import Database
+from service.core.settings import Settings
+from service.results.cache import MetricCache
+from service.results.significance import paired
+from service.results.summary import seed_stats
+
+STATS = ("normalized_return", "normalized_final_return", "eval_return", "final_return", "eval_violation_rate",
+         "violation_rate")
+
+
+def per_seed(db: Database, experiment_id: str, method: str) -> dict[str, dict[int, float | None]]:
+    with db.read() as s:
+        stats, _, _ = seed_stats(s, MetricCache(), experiment_id, include="finished")
+    st = next((x for x in stats if x.group.method == method), None)
+    if st is None:
+        raise SystemExit(f"{experiment_id}: no finished {method} jobs")
+    return {name: st.by_seed(name) for name in STATS}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("base")
+    ap.add_argument("variant")
+    ap.add_argument("--method", default="casrl")
+    ap.add_argument("--database-url")
+    ap.add_argument("--alpha", type=float, default=0.1)
+    ap.add_argument("--max-violation", type=float, default=0.02)
+    args = ap.parse_args()
+    url = args.database_url or Settings().resolved_database_url
+    db = Database.from_url(url)
+    a, b = per_seed(db, args.variant, args.method), per_seed(db, args.base, args.method)
+    out: dict[str, Any] = {"base": args.base, "variant": args.variant, "method": args.method}
+    for name in STATS:
+        test = paired(a[name], b[name]).as_dict()
+        out[name] = {"variant_by_seed": a[name], "base_by_seed": b[name], **test}
+        print(f"{name:24s} n={test['n']} variant-base={test['difference']} [{test['ci_low']}, {test['ci_high']}] p={test['p']}")
+    n = out["normalized_return"]
+    vio = [v for v in a["eval_violation_rate"].values() if v is not None]
+    adopt = bool(n["n"] >= 3 and n["difference"] is not None and n["difference"] > 0 and n["p"] is not None
+                 and n["p"] < args.alpha and vio and sum(vio) / len(vio) <= args.max_violation)
+    out["decision"] = {"rule": f"paired normalized eval return higher at p < {args.alpha} over >= 3 seeds, "
+                       f"variant mean eval violation rate <= {args.max_violation}", "adopt_as_candidate": adopt}
+    print(json.dumps(out, default=str))
+
+
+if __name__ == "__main__":
+    main()
