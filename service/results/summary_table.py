@@ -38,6 +38,13 @@ COLUMNS: tuple[tuple[str, str, bool], ...] = (
     ("eval_violation_rate", "eval violations", True),
 )
 
+#: the statistics read against the oracle's ceiling: a second table, only for an experiment with oracle jobs
+CEILING_COLUMNS: tuple[tuple[str, str, bool], ...] = (
+    ("normalized_return", "eval return / oracle", False),
+    ("normalized_final_return", "adaptive return / oracle, last {w}", False),
+    ("feasible_eval_return", "eval return, feasible cells", False),
+)
+
 
 #: the most decimals a cell shows (a narrower interval is shown as this many)
 MAX_DECIMALS = 6
@@ -120,7 +127,31 @@ def to_markdown(summary: dict[str, Any], cost: dict[str, Any]) -> str:
         row += method_cells(m)
         row.append("–" if hours is None else f"{hours:.2f}")
         lines.append("| " + " | ".join(row) + " |")
+    if summary.get("feasible_min") is not None:
+        lines += ceiling_table(summary, window)
     return "\n".join(lines) + "\n"
+
+
+def ceiling_table(summary: dict[str, Any], window: str) -> list[str]:
+    """The returns read against the ceiling, with the evaluation episodes each seed's ratio left out."""
+    headers = ["env", "method", *(h.format(w=window) for _, h, _ in CEILING_COLUMNS),
+               "eval episodes: feasible / infeasible / no oracle"]
+    lines = [
+        "",
+        "## Read against the ceiling",
+        "",
+        f"Per method: {CELL_KIND}, over each seed's feasible episodes only: those whose oracle return (the planner on "
+        f"the true dynamics, same seed and episode) is at least {summary['feasible_min']:g}. The episodes left out "
+        "are counted in the last column, summed over seeds.",
+        "",
+        "| " + " | ".join(headers) + " |",
+        "|" + "---|" * len(headers),
+    ]
+    for m in summary["methods"]:
+        c = (m.get("ceiling") or {}).get("eval", {})
+        counts = f"{c.get('feasible', 0)} / {c.get('infeasible', 0)} / {c.get('unpaired', 0)}"
+        lines.append("| " + " | ".join([m["env"], m["method"], *(cell(m[k], p) for k, _, p in CEILING_COLUMNS), counts]) + " |")
+    return lines
 
 
 def summary_markdown(

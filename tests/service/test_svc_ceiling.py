@@ -142,3 +142,8 @@ def test_the_api_serves_the_ceiling(known: str, settings: Settings) -> None:
         assert {m["method"]: m["ceiling"]["eval"]["infeasible"] for m in r.json()["methods"]}["pets"] == 0
         assert client.get(f"/experiments/{known}/heatmap.png", params={"metric": "normalized_return"}).status_code == 200
         assert client.get(f"/experiments/{known}/summary", params={"feasible_min": -1}).status_code == 422
+        md = client.get(f"/experiments/{known}/summary.md").text
+        assert "## Read against the ceiling" in md
+        pets_row = next(line for line in md.splitlines() if line.startswith("| cartpole | pets |") and "/ oracle" not in line
+                        and line.count("|") == 7)
+        assert "0.5" in pets_row and pets_row.endswith("| 12 / 4 / 8 |")

@@ -3,7 +3,8 @@
 // experiment's server-sent events (each event schedules a throttled refresh).
 "use strict";
 
-const METRICS = ["return", "violation_rate", "violation_count", "mse_safe", "mse_unsafe", "planning_ms"];
+const METRICS = ["return", "violation_rate", "violation_count", "mse_safe", "mse_unsafe", "planning_ms",
+  "normalized_return", "regret", "oracle_return"]; // the last three: against the oracle's ceiling (an experiment with oracle jobs)
 const PHASES = ["adapt", "eval", "pretrain"];
 const REFRESH_MS = 1500;
 const LIST_POLL_MS = 4000;
@@ -326,7 +327,8 @@ function experimentView(root, id) {
         continue;
       }
       if (len) right = Math.max(right, budget(m));
-      if (state.bands) {
+      const ceiling = m.method === "oracle"; // the ceiling, as in the figures: dashed, no band (its spread is the draws')
+      if (state.bands && !ceiling) {
         const low = rolling(m.ci_low, k), high = rolling(m.ci_high, k);
         const xs = [], lo = [], hi = [];
         m.episodes.forEach((x, i) => { if (low[i] !== null && high[i] !== null) { xs.push(x); lo.push(low[i]); hi.push(high[i]); } });
@@ -337,7 +339,8 @@ function experimentView(root, id) {
         }
       }
       traces.push({ x: m.episodes, y: rolling(m.mean, k), type: "scatter", mode: m.episodes.length < 3 ? "lines+markers" : "lines",
-        name: `${m.method} (n≤${Math.max(0, ...m.n)})`, legendgroup: m.method, line: { color: col, width: 2 }, visible,
+        name: `${m.method}${ceiling ? ": the ceiling" : ""} (n≤${Math.max(0, ...m.n)})`, legendgroup: m.method,
+        line: { color: col, width: 2, dash: ceiling ? "dash" : "solid" }, visible,
         customdata: m.n, hovertemplate: `episode %{x}<br>${k > 1 ? `rolling mean (${k})` : "mean"} %{y:.4g}<br>n=%{customdata}<extra>${m.method}</extra>` });
     }
     const metricTitle = c.metric.replace(/_/g, " ") + (k > 1 ? ` (rolling mean, ${k} episodes)` : "");
