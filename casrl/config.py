@@ -54,7 +54,7 @@ class EnvConfig(_Strict):
 
 
 class EnsembleConfig(_Strict):
-    added_later = frozenset({"input_std_floor", "delta_std_floor"})
+    added_later = frozenset({"input_std_floor", "delta_std_floor", "refit_in_adapt"})
 
     members: int = Field(5, ge=1, le=100)
     hidden: list[int] = Field(default_factory=lambda: [200, 200, 200])
@@ -72,6 +72,10 @@ class EnsembleConfig(_Strict):
         None, gt=0, description="least std (raw units) h's input normaliser scales a dimension by (None = off): on "
         "feeding the patient's head is static in T_pre (std 1e-4 to 1e-3), so adaptive head poses reach hundreds of "
         "sigmas for h and for g, which reads h's standardised inputs (docs/feeding.md)"
+    )
+    refit_in_adapt: bool = Field(
+        False, description="CASRL: refit h on T_pre plus every adaptive episode after each one, as PETS does, and let g "
+        "learn the residual of the current h (a deviation: the paper freezes h after T_pre; docs/probes.md)"
     )
     delta_std_floor: float | None = Field(
         None, gt=0, description="the same for h's targets, the per-step state changes; g's targets are residuals in "
@@ -146,6 +150,15 @@ class Config(_Strict):
     cem: CEMConfig = Field(default_factory=CEMConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     method: dict[str, Any] = Field(default_factory=dict, description="method-specific settings")
+
+    @model_validator(mode="after")
+    def _refit_once_per_episode(self) -> Config:
+        if self.ensemble.refit_in_adapt and self.anp.replay_pretrain:
+            raise ValueError(
+                "ensemble.refit_in_adapt and anp.replay_pretrain together would fit h on the T_pre episodes twice "
+                "(they would be both h's pre-training data and g's replay); set one"
+            )
+        return self
 
     @model_validator(mode="after")
     def _train_as_you_plan(self) -> Config:

@@ -71,3 +71,27 @@ def test_a_damaged_entry_is_ignored_and_a_cached_run_resumes_exactly(tmp_path: P
     rest, out = _run("casrl", cache, store=resumed)
     assert out["pretrain_cache_key"] is None and out["resumed_from"] == n_pre + 1  # a resumed run does not consult it
     assert_same_numbers(rest, hit[n_pre + 1:])
+
+
+def test_refit_in_adapt_keeps_h_learning_and_g_on_the_current_residual() -> None:
+    """``ensemble.refit_in_adapt``: h's holdout error is reported after every adaptive episode (it is
+    fitted there), h's weights change between adaptive episodes, and the run stays exact on resume."""
+    import pytest
+    from casrl.run import resolve_config
+
+    store = MemoryCheckpointStore()
+    records, _ = _run("casrl", None, store=store, **{"ensemble.refit_in_adapt": True})
+    adapt = [r for r in records if r["phase"] == "adapt"]
+    assert adapt and all("h_holdout_mse" in r["metrics"] and "g_nll" in r["metrics"] for r in adapt)
+    frozen, _ = _run("casrl")
+    assert not any("h_holdout_mse" in r["metrics"] for r in frozen if r["phase"] == "adapt")
+    # the refit changes the model the planner rolls out: the last adaptive episode's one-step error differs
+    assert adapt[-1]["metrics"]["mse_safe"] != next(r for r in frozen if r["phase"] == "adapt" and r["episode"] == 2)["metrics"]["mse_safe"]
+    # resumed after the first adaptive episode (h refitted, g's replay recomputed), the rest is exact
+    k = records.index(adapt[0]) + 1
+    resumed = MemoryCheckpointStore()
+    resumed.blobs = {k: store.blobs[k]}
+    rest, _ = _run("casrl", None, store=resumed, **{"ensemble.refit_in_adapt": True})
+    assert_same_numbers(rest, records[k:])
+    with pytest.raises(ValueError, match="refit_in_adapt"):
+        resolve_config(RunSpec(method="casrl", overrides={"ensemble.refit_in_adapt": True, "anp.replay_pretrain": True}))

@@ -197,7 +197,24 @@ class CASRL(ModelBasedMethod):
             x = self.model_input(episode.obs, episode.act)
             self.h.in_norm.fit(x), self.h.out_norm.fit(episode.next_obs - episode.obs)
         self.replay.add(self._cache_xy(episode))
-        return self.train_g(self.replay.episodes, self.adapt_updates())
+        refit = self.refit_h() if self.cfg.ensemble.refit_in_adapt else {}
+        return {**refit, **self.train_g(self.replay.episodes, self.adapt_updates())}
+
+    def refit_h(self) -> dict[str, float]:
+        """``ensemble.refit_in_adapt``: h learns on T_pre and every adaptive episode, as PETS's does.
+
+        A deviation from the paper, which freezes h after T_pre: here the prior keeps
+        learning and g learns the residual of the *current* h, so every replayed episode's
+        residual targets (and g's inputs, standardised by h's refitted normaliser) are
+        computed again against the new h before g's updates.
+        """
+        both = EpisodicReplay(capacity=10**9)
+        for e in self.pretrain_data.episodes + self.replay.episodes:
+            both.add(e)
+        info = self.fit_h(both)
+        for e in self.replay.episodes:
+            self._cache_xy(e)
+        return info
 
     def adapt_updates(self) -> int:
         """g's updates after one adaptive episode: the per-episode budget, raised to meet the run's floor."""
