@@ -18,6 +18,8 @@ methods:
 - name: pcpo
   overrides:
     adapt_episodes: 200
+- name: oracle
+  overrides: {}
 seeds: 5
 episodes: null
 preset: study
