@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from casrl.buffer import Episode, EpisodicReplay, pad_sets, split_context_target
+from casrl.buffer import Episode, EpisodicReplay, split_context_target
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import masked_mse
@@ -73,22 +73,35 @@ class CASRL(ModelBasedMethod):
         episode.extras["x"], episode.extras["y"] = x, y
         return episode
 
-    def train_g(self, episodes: list[Episode], updates: int) -> dict[str, float]:
+    def g_batch(self, episodes: list[Episode]) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[torch.Tensor]]:
+        """One training batch of g: ``anp.batch_episodes`` episodes drawn with replacement, each split into
+        its target set (unpadded) and the rows of it that form the context, from ``self.generator`` alone.
+
+        The draws are those of the padded batch this replaced (the same calls in the same order),
+        so a run's numbers change only by float order.
+        """
         ac = self.cfg.anp
+        picks = torch.randint(len(episodes), (ac.batch_episodes,), generator=self.generator)
+        targets, context_rows = [], []
+        for i in picks.tolist():
+            ep = episodes[i]
+            ci, ti = split_context_target(ep.unsafe, self.generator, ac.max_context, ac.extra_targets, ac.prioritized)
+            where = torch.full((len(ep),), -1, dtype=torch.long)
+            where[ti] = torch.arange(ti.numel())  # the targets are distinct transitions holding every context one
+            rows = where[ci]
+            if ci.numel() and int(rows.min()) < 0:  # split_context_target's contract: C is a subset of T
+                raise AssertionError("a context transition is missing from the target set")
+            targets.append((ep.extras["x"][ti], ep.extras["y"][ti]))
+            context_rows.append(rows)
+        return targets, context_rows
+
+    def train_g(self, episodes: list[Episode], updates: int) -> dict[str, float]:
         if not episodes or updates == 0:
             return {}
         nll = kl = float("nan")
         for _ in range(updates):
-            picks = torch.randint(len(episodes), (ac.batch_episodes,), generator=self.generator)
-            xc, yc, xt, yt = [], [], [], []
-            for i in picks.tolist():
-                ep = episodes[i]
-                ci, ti = split_context_target(ep.unsafe, self.generator, ac.max_context, ac.extra_targets, ac.prioritized)
-                xc.append(ep.extras["x"][ci]), yc.append(ep.extras["y"][ci])
-                xt.append(ep.extras["x"][ti]), yt.append(ep.extras["y"][ti])
-            Xc, Yc, Mc = (t.to(self.device) for t in pad_sets(xc, yc))
-            Xt, Yt, Mt = (t.to(self.device) for t in pad_sets(xt, yt))
-            loss, info = self.g.elbo_loss(Xc, Yc, Xt, Yt, Mc, Mt, generator=self.dev_gen)
+            targets, context_rows = self.g_batch(episodes)
+            loss, info = self.g.elbo_loss_sets(targets, context_rows, generator=self.dev_gen)
             if not torch.isfinite(loss):
                 raise FloatingPointError("ANP loss is not finite")
             self.g_opt.zero_grad(set_to_none=True)
@@ -100,12 +113,37 @@ class CASRL(ModelBasedMethod):
         return {"g_nll": nll, "g_kl": kl}
 
     # ---- planning -----------------------------------------------------------------
+    def reset_context(self) -> None:
+        super().reset_context()
+        # g's inputs and targets of the episode's transitions so far (see context_xy)
+        self._ctx_x: torch.Tensor | None = None
+        self._ctx_y: torch.Tensor | None = None
+
+    def context_xy(self, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """g's inputs and targets of the episode's last ``n`` transitions, or None before the first.
+
+        Each transition's pair is computed once, when a control step first needs it: h and the
+        normalisers do not change within an episode (h is frozen after pre-training, and the
+        no-pretraining ablation fits its normalisers between episodes), so recomputing the
+        whole context at every step, as the planner once did, gave the same rows at ~200x the
+        cost.  The rows equal ``g_xy`` on the whole context up to float order.
+        """
+        if not self._ctx_obs or n <= 0:
+            return None
+        done = 0 if self._ctx_x is None else self._ctx_x.shape[0]
+        if done < len(self._ctx_obs):
+            new = (torch.as_tensor(np.stack(v[done:])) for v in (self._ctx_obs, self._ctx_act, self._ctx_next))
+            x, y = self.g_xy(*new)
+            self._ctx_x = x if self._ctx_x is None else torch.cat([self._ctx_x, x])
+            self._ctx_y = y if self._ctx_y is None else torch.cat([self._ctx_y, y])
+        return self._ctx_x[-n:], self._ctx_y[-n:]
+
     def context(self) -> ANPContext:
-        recent = self.recent_context(self.cfg.planner.context_size)
+        recent = self.context_xy(self.cfg.planner.context_size)
         if recent is None:
             empty = torch.zeros(1, 0, self.in_dim, device=self.device)
             return self.g.encode(empty, torch.zeros(1, 0, self.task.obs_dim, device=self.device))
-        x, y = self.g_xy(*recent)
+        x, y = recent
         return self.g.encode(x[None].to(self.device), y[None].to(self.device))
 
     def learned_step(self, ctx: ANPContext) -> StepFn:

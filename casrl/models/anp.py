@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from casrl.models.ensemble import fused_linear_available, linear_act, split_last
 
-__all__ = ["ANP", "ANPContext", "PlanningDecoder"]
+__all__ = ["ANP", "ANPContext", "PlanningDecoder", "SetIndex"]
 
 _SIGMA_FLOOR = 0.1
 
@@ -120,6 +120,62 @@ def _attend(q: Tensor, k: Tensor, v: Tensor, key_mask: Tensor | None) -> Tensor:
         return out[..., :dv] / out[..., dv:].clamp_min(1e-30)
 
 
+@dataclass(frozen=True)
+class SetIndex:
+    """Where each of several sets lies in a stack of their rows (g's training batch, unpadded).
+
+    ``sizes`` are the sets' row counts in order; ``segments`` the set of each row, for the
+    per-set sums (``index_add_``), built once per batch.
+    """
+
+    sizes: tuple[int, ...]
+    segments: Tensor  # (sum sizes,) long
+
+    @classmethod
+    def of(cls, sizes: Sequence[int], device: torch.device | str = "cpu") -> SetIndex:
+        sizes = tuple(int(k) for k in sizes)
+        segments = torch.repeat_interleave(torch.arange(len(sizes), device=device), torch.tensor(sizes, device=device))
+        return cls(sizes, segments)
+
+    @property
+    def count(self) -> int:
+        return len(self.sizes)
+
+    def sums(self, rows: Tensor) -> Tensor:
+        """Per-set sums of ``(sum sizes, ...)`` rows -> ``(count, ...)`` (a set without rows sums to 0)."""
+        out = rows.new_zeros(self.count, *rows.shape[1:])
+        return out.index_add_(0, self.segments, rows)
+
+    def rows_of(self, per_set: Tensor) -> Tensor:
+        """``(count, ...)`` per-set values -> one per row ``(sum sizes, ...)``."""
+        return per_set.index_select(0, self.segments)
+
+
+def _attend_sets(q: Tensor, k: Tensor, v: Tensor, sets: SetIndex, scale: float, keys: SetIndex | None = None) -> Tensor:
+    """Attention of each set's queries on its own keys: ``(H, sum n, dk)`` stacks -> ``(H, sum n, dv)``.
+
+    ``keys`` says where each set's keys lie when they are not the queries' rows (cross-
+    attention: targets on their context).  A set without keys attends to nothing and
+    returns 0, as ``_attend`` does for a row whose keys are all padding.  Each set runs
+    through ``scaled_dot_product_attention`` without a mask (softmax with its row max
+    shift: the maths of ``_attend``'s bounded shift, in another float order), so no
+    score is computed for padding; the sets' sizes vary by a factor of up to 200 in g's
+    training batches, where padding to the largest did 2-3x the attention's work.
+    """
+    keys = keys or sets
+    with torch.autocast(device_type=q.device.type, enabled=False):
+        q, k, v = q.float(), k.float(), v.float()
+        outs = []
+        qs, ks, vs = q.split(sets.sizes, 1), k.split(keys.sizes, 1), v.split(keys.sizes, 1)
+        for qi, ki, vi in zip(qs, ks, vs):
+            if ki.shape[1] == 0 or qi.shape[1] == 0:
+                outs.append(qi.new_zeros(qi.shape[0], qi.shape[1], vi.shape[-1]))
+            else:
+                # (1, H, n, d): the 4-d layout takes the fused (flash) CPU kernel, a 3-d one the unfused maths
+                outs.append(F.scaled_dot_product_attention(qi[None], ki[None], vi[None], scale=scale)[0])
+        return outs[0] if len(outs) == 1 else torch.cat(outs, 1)
+
+
 class _SelfAttentionBlock(nn.Module):
     """Multi-head self-attention + feed-forward, residual + LayerNorm after each."""
 
@@ -138,6 +194,20 @@ class _SelfAttentionBlock(nn.Module):
         q, k, v = self.qkv(h).view(b, n, 3, self.heads, self.dk).permute(2, 0, 3, 1, 4)
         att = _attend(q, k * self.dk**-0.5, v, mask)
         h = self.norm1(h + self.out(att.transpose(1, 2).reshape(b, n, d)))
+        return self.norm2(h + self.ff(h))
+
+    def forward_sets(self, h: Tensor, sets: SetIndex) -> Tensor:
+        """``forward`` on the points of several sets stacked as rows, ``(sum n_i, dim)``: no padding.
+
+        Every layer but the attention is row-wise, so it runs once over all the rows; the
+        attention runs per set, each over its own points only.  For the real points this is
+        the maths of the padded ``forward`` (a padded key has weight 0 there), in another
+        float order.
+        """
+        n, d = h.shape
+        qkv = self.qkv(h).view(n, 3, self.heads, self.dk).permute(1, 2, 0, 3)  # (3, H, sum n, dk)
+        att = _attend_sets(qkv[0], qkv[1], qkv[2], sets, self.dk**-0.5)  # (H, sum n, dk)
+        h = self.norm1(h + self.out(att.transpose(0, 1).reshape(n, d)))
         return self.norm2(h + self.ff(h))
 
 
@@ -333,6 +403,73 @@ class ANP(nn.Module):
         loss = ((nll_sum + kl) / n_t).mean()
         return loss, {"nll": float((nll_sum / n_t).mean().detach()), "kl": float(kl.mean().detach())}
 
+    def _pool_latent(self, h: Tensor, sets: SetIndex) -> tuple[Tensor, Tensor]:
+        """``_latent`` after its encoder, on stacked sets' encoded rows ``(sum n_i, latent)`` -> per-set ``(mu, sigma)``."""
+        if self.lat_self is not None:
+            h = self.lat_self.forward_sets(h, sets)
+        sizes = torch.tensor(sets.sizes, device=h.device, dtype=h.dtype)[:, None]
+        pooled = sets.sums(h) / sizes.clamp_min(1.0)
+        mu, raw = self.lat_head(pooled).chunk(2, dim=-1)
+        sigma = _SIGMA_FLOOR + (1 - _SIGMA_FLOOR) * torch.sigmoid(raw)
+        if min(sets.sizes) == 0:  # sets without points fall back to the N(0, I) prior
+            has_any = sizes > 0
+            mu = torch.where(has_any, mu, torch.zeros_like(mu))
+            sigma = torch.where(has_any, sigma, torch.ones_like(sigma))
+        return mu, sigma
+
+    def elbo_loss_sets(
+        self,
+        targets: Sequence[tuple[Tensor, Tensor]],
+        context_rows: Sequence[Tensor],
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """:meth:`elbo_loss` on a batch of unpadded sets: target set ``i`` is ``targets[i] = (x_t, y_t)`` and
+        its context is the rows ``context_rows[i]`` of it (``elbo_loss``'s targets include the context).
+
+        The same loss as ``elbo_loss`` on the padded batch (same maths, the same draws from
+        ``generator``), computed without padding: the networks run once over the stacked
+        real points and the attention per set.  g's training batches hold sets of 1 to 250
+        points padded to the largest, which spent most of an update's work on padding.  The
+        row-wise networks that read both sets (the latent encoder, the query MLP that makes
+        keys and queries) run on the target rows only, and the context rows take theirs.
+        """
+        dev = self.w_o.weight.device
+        xt = torch.cat([t[0] for t in targets]).to(dev)
+        yt = torch.cat([t[1] for t in targets]).to(dev)
+        ts = SetIndex.of([t[0].shape[0] for t in targets], dev)
+        cs = SetIndex.of([r.shape[0] for r in context_rows], dev)
+        offsets = [0]
+        for k in ts.sizes[:-1]:
+            offsets.append(offsets[-1] + k)
+        rows = torch.cat([r.to(dev, torch.long) + o for r, o in zip(context_rows, offsets)])  # context rows in the stack
+        heads, dk = self.heads, self.dk
+        xyt = torch.cat([xt, yt], dim=-1)
+        lat_t = self.lat_encoder(xyt)
+        query_t = self.query_mlp(xt)
+        # context: q(z | C), and the per-head keys and values of the deterministic path
+        prior_mu, prior_sigma = self._pool_latent(lat_t.index_select(0, rows), cs)
+        s = self.det_encoder(xyt.index_select(0, rows))
+        if self.det_self is not None:
+            s = self.det_self.forward_sets(s, cs)
+        keys = self.w_k(query_t.index_select(0, rows)).view(-1, heads, dk).transpose(0, 1)  # (H, sum n_c, dk)
+        values = self.w_v(s).view(-1, heads, dk).transpose(0, 1)
+        # targets: z from the posterior q(z | T), one draw per set
+        post_mu, post_sigma = self._pool_latent(lat_t, ts)
+        eps = torch.randn(post_mu.shape, generator=generator, device=post_mu.device, dtype=post_mu.dtype)
+        z = ts.rows_of(post_mu + post_sigma * eps)  # (sum n_t, latent)
+        q = self.w_q(query_t).view(-1, heads, dk).transpose(0, 1)
+        att = _attend_sets(q, keys, values, ts, dk**-0.5, keys=cs)  # (H, sum n_t, dv)
+        r = self.w_o(att.transpose(0, 1).reshape(-1, self.det_dim))
+        out = self.decoder(torch.cat([r, z.to(r.dtype), xt.to(r.dtype)], dim=-1)).float()
+        mean, raw = out.chunk(2, dim=-1)
+        sigma = _SIGMA_FLOOR + (1 - _SIGMA_FLOOR) * F.softplus(raw)
+        logp = _normal_log_prob(mean, sigma, yt.float()).sum(-1)  # (sum n_t,)
+        n_t = torch.tensor(ts.sizes, device=logp.device, dtype=logp.dtype).clamp_min(1.0)
+        nll_sum = -ts.sums(logp)
+        kl = _normal_kl(post_mu, post_sigma, prior_mu, prior_sigma).sum(-1)  # (B,)
+        loss = ((nll_sum + kl) / n_t).mean()
+        return loss, {"nll": float((nll_sum / n_t).mean().detach()), "kl": float(kl.mean().detach())}
+
     def log_likelihood(
         self,
         x_c: Tensor,
@@ -360,6 +497,23 @@ class ANP(nn.Module):
         y_rows = y_t[:, None].expand(-1, n_z, -1, -1).reshape(b, n_z * nt, -1).float()
         logp = torch.distributions.Normal(mean, sigma).log_prob(y_rows).sum(-1).view(b, n_z, nt)
         return torch.logsumexp(logp, dim=1) - math.log(n_z)
+
+
+def _normal_log_prob(mean: Tensor, sigma: Tensor, y: Tensor) -> Tensor:
+    """``Normal(mean, sigma).log_prob(y)``: torch.distributions' own expression, without its argument checks.
+
+    The checks (sigma > 0 and finite values) read a value back per call; sigma is at least
+    the floor by construction.
+    """
+    var = sigma**2
+    return -((y - mean) ** 2) / (2 * var) - sigma.log() - math.log(math.sqrt(2 * math.pi))
+
+
+def _normal_kl(mu_p: Tensor, sigma_p: Tensor, mu_q: Tensor, sigma_q: Tensor) -> Tensor:
+    """``kl_divergence(Normal(mu_p, sigma_p), Normal(mu_q, sigma_q))``: torch.distributions' expression."""
+    var_ratio = (sigma_p / sigma_q).pow(2)
+    t1 = ((mu_p - mu_q) / sigma_q).pow(2)
+    return 0.5 * (var_ratio + t1 - 1 - var_ratio.log())
 
 
 # Row blocks of the planner's cross-attention hold at most this many scores (16 MB of
