@@ -142,9 +142,8 @@ def plan_panel(payload: dict[str, Any]) -> PanelPlan:
     if converged:  # the widest budget among the curves
         right = max(b for (m, _), b in zip(series, budgets) if b <= 2 * common)
         xlim: tuple[float, float] | None = (-0.5, right - 0.5)
-    else:
-        planned = payload.get("planned_episodes")
-        xlim = (-0.5, planned - 0.5) if planned else None
+    else:  # the drawn methods' widest budget: a method with no value here (PCPO in a ceiling metric) sets none
+        xlim = (-0.5, max(budgets) - 0.5)
     clipped = bool(extent) and (min(extent) < ylow or max(extent) > yhigh)
     return PanelPlan(curves, converged, xlim, (ylow, yhigh), clipped)
 
