@@ -460,9 +460,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _leftovers(root: Path) -> int:
-    """Files /health left in the artifact root (anything but the filler and the jobs' folder)."""
+    """Files /health left in the artifact root (anything but the filler, the jobs' checkpoints and the
+    pre-training cache's entries)."""
     time.sleep(1.0)  # a few /health calls have run against the full store by now
-    return sum(1 for p in root.rglob("*") if p.is_file() and p.name != "filler" and "jobs" not in p.parts)
+    return sum(1 for p in root.rglob("*")
+               if p.is_file() and p.name != "filler" and "jobs" not in p.parts and "pretrain" not in p.parts)
 
 
 def _sqlite_full(base: Path, redis: PrivateRedis, fault: float, bound: float, episodes: int) -> dict[str, Any]:
