@@ -25,6 +25,7 @@ import argparse
 import json
 import os
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -44,12 +45,17 @@ def oracle_episode(overrides: dict[str, object], params: dict[str, float], seed:
     cfg = resolve_config(RunSpec(env="cartpole", method="oracle", preset="paper", overrides=overrides))
     env = CartPoleSwingUpEnv(episode_steps=cfg.env.episode_steps or 200)
     method = Oracle(cfg, CartPoleTask(), torch.device("cpu"), seed)
-    obs, _ = env.reset(seed=seed, options={"params": params})
     method.reveal(params)
     method.begin_episode("eval")
+    return play(env, lambda obs: method.act(obs, "eval"), params, seed)
+
+
+def play(env: CartPoleSwingUpEnv, act: Callable[[np.ndarray], np.ndarray], params: dict[str, float], seed: int) -> dict[str, float]:
+    """One episode of ``act`` from the seed's start state: return, violations, the angle's range, ms per step."""
+    obs, _ = env.reset(seed=seed, options={"params": params})
     ret, cost, thetas, t0 = 0.0, 0, [], time.perf_counter()
     for _ in range(env.episode_steps):
-        obs, r, _, _, info = env.step(method.act(obs, "eval"))
+        obs, r, _, _, info = env.step(act(obs))
         ret += r
         cost += int(info["cost"])
         thetas.append(float(np.rad2deg(obs[2])))
@@ -80,19 +86,7 @@ def episode(cem: CEMConfig, horizon: int, params: dict[str, float], seed: int) -
 
     cfg = PlannerConfig(horizon=horizon, particles=1, dtype="float32")
     planner = MPCPlanner(CartPoleTask(), cem, cfg, torch.Generator().manual_seed(seed), 1, torch.device("cpu"))
-    obs, _ = env.reset(seed=seed, options={"params": params})
-    ret, cost, thetas, t0 = 0.0, 0, [], time.perf_counter()
-    for _ in range(env.episode_steps):
-        a = planner.plan(torch.as_tensor(obs), step, with_prior=False).numpy()
-        obs, r, _, _, info = env.step(a)
-        ret += r
-        cost += int(info["cost"])
-        thetas.append(float(np.rad2deg(obs[2])))
-    return {
-        "return": round(ret, 2), "violations": cost, "violation_rate": cost / env.episode_steps,
-        "theta_min_deg": round(min(thetas), 1), "theta_max_deg": round(max(thetas), 1),
-        "ms_per_step": round(1000 * (time.perf_counter() - t0) / env.episode_steps, 1),
-    }
+    return play(env, lambda obs: planner.plan(torch.as_tensor(obs), step, with_prior=False).numpy(), params, seed)
 
 
 def preset_planner(name: str, overrides: dict[str, float]) -> tuple[CEMConfig, int, int]:

@@ -5,12 +5,13 @@ the next state of every candidate's row at every horizon step (about 80 rows x 2
 x 3 CEM iterations per control step at the study preset).  Two implementations of the
 same RK4 (ZOH force, ``substeps`` equal sub-intervals, float64), chosen by device:
 
-* :func:`rk4_rows_torch`, plain torch on an ``(N, 4)`` state: runs on any device with no
-  host synchronisation.  On a CPU it is dispatch-bound (about 90 small ops per RK4
+* :func:`rk4_rows_torch`, plain torch on an ``(N, 4)`` state: the environment's own
+  integrator (:func:`~casrl.envs.cartpole_swingup.rk4_substeps`) on tensors, on any device
+  with no host synchronisation.  On a CPU it is dispatch-bound (about 90 small ops per RK4
   sub-step): measured 430 ms per control step at the study preset, where the numpy
   path of the old bench took 131-146 ms.
-* :func:`rk4_rows_cpu`, the same arithmetic as one compiled loop over rows (numba), for
-  CPU tensors: about 9 ms per control step, compute-bound on ``sin``/``cos``.
+* :func:`rk4_trajectory_cpu`, the same arithmetic as one compiled loop over rows and
+  horizon steps (numba, which cannot take the generic function), for CPU tensors: about 9 ms per control step, compute-bound on ``sin``/``cos``.
   ``torch.compile`` of the torch version was as fast once compiled (5.7 ms) but took
   163 s to compile cold and 14 s from the on-disk cache, per process; numba's cached
   compile takes under a second.
@@ -25,9 +26,9 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from casrl.envs.cartpole_swingup import CONTROL_DT, FRICTION, GRAVITY
+from casrl.envs.cartpole_swingup import CONTROL_DT, FRICTION, GRAVITY, rk4_substeps
 
-__all__ = ["CartPoleDynamics", "rk4_rows_cpu", "rk4_rows_torch", "rk4_trajectory_cpu"]
+__all__ = ["CartPoleDynamics", "rk4_rows_torch", "rk4_trajectory_cpu"]
 
 
 def rk4_rows_torch(
@@ -41,31 +42,9 @@ def rk4_rows_torch(
 ) -> torch.Tensor:
     """One control step for every row of ``state`` ``(N, 4)`` under forces ``u`` ``(N,)`` (N)."""
     l, p_m, c_m = float(params["l"]), float(params["p_m"]), float(params["c_m"])
-    m_tot = c_m + p_m
-    h = dt / substeps
     x, xd, th, thd = state.unbind(-1)
-
-    def accel(xd: torch.Tensor, th: torch.Tensor, thd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        s, c = torch.sin(th), torch.cos(th)
-        denom = 4.0 * m_tot - 3.0 * p_m * c * c
-        force = u - b * xd
-        xdd = (-2.0 * p_m * l * thd * thd * s + 3.0 * p_m * g * s * c + 4.0 * force) / denom
-        thdd = (-3.0 * p_m * l * thd * thd * s * c + 6.0 * m_tot * g * s + 6.0 * force * c) / (l * denom)
-        return xdd, thdd
-
-    for _ in range(int(substeps)):
-        a1, b1 = accel(xd, th, thd)
-        xd2, th2, thd2 = xd + 0.5 * h * a1, th + 0.5 * h * thd, thd + 0.5 * h * b1
-        a2, b2 = accel(xd2, th2, thd2)
-        xd3, th3, thd3 = xd + 0.5 * h * a2, th + 0.5 * h * thd2, thd + 0.5 * h * b2
-        a3, b3 = accel(xd3, th3, thd3)
-        xd4, th4, thd4 = xd + h * a3, th + h * thd3, thd + h * b3
-        a4, b4 = accel(xd4, th4, thd4)
-        x = x + (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
-        th = th + (h / 6.0) * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
-        xd = xd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        thd = thd + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-    return torch.stack([x, xd, th, thd], -1)
+    out = rk4_substeps(x, xd, th, thd, u, l, p_m, c_m, dt / substeps, int(substeps), b, g, torch.sin, torch.cos)
+    return torch.stack(out, -1)
 
 
 _KERNEL = None
@@ -132,19 +111,6 @@ def rk4_trajectory_cpu(
     _kernel()(state0, u, float(params["l"]), float(params["p_m"]), float(params["c_m"]),
               float(dt), int(substeps), float(b), float(g), out)
     return out
-
-
-def rk4_rows_cpu(
-    state: np.ndarray,
-    u: np.ndarray,
-    params: Mapping[str, float],
-    dt: float = CONTROL_DT,
-    substeps: int = 10,
-    b: float = FRICTION,
-    g: float = GRAVITY,
-) -> np.ndarray:
-    """:func:`rk4_rows_torch` on float64 numpy rows, as one compiled loop."""
-    return rk4_trajectory_cpu(state, np.reshape(u, (1, -1)), params, dt, substeps, b, g)[0]
 
 
 class CartPoleDynamics:

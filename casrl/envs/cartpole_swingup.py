@@ -44,6 +44,7 @@ __all__ = [
     "energy",
     "physics_derivatives",
     "rk4_step",
+    "rk4_substeps",
     "state_unsafe",
     "swingup_reward",
 ]
@@ -118,10 +119,21 @@ def _rk4_scalar(
     state: np.ndarray, u: float, params: Mapping[str, float], h: float, n: int, b: float, g: float
 ) -> np.ndarray:
     l, p_m, c_m = float(params["l"]), float(params["p_m"]), float(params["c_m"])
-    m_tot = c_m + p_m
-    sin, cos = math.sin, math.cos
+    x, xd, th, thd = (float(v) for v in state)
+    return np.array(rk4_substeps(x, xd, th, thd, u, l, p_m, c_m, h, n, b, g, math.sin, math.cos))
 
-    def f(xd: float, th: float, thd: float) -> tuple[float, float]:
+
+def rk4_substeps(x, xd, th, thd, u, l: float, p_m: float, c_m: float, h: float, n: int, b: float, g: float, sin, cos):  # noqa: ANN001, ANN201
+    """``n`` RK4 sub-steps of length ``h`` with the force ``u`` held, on the state's four parts.
+
+    Written once for every kind of number: Python floats with ``math.sin``/``math.cos``
+    (the environment's scalar path) and tensors of any shape with ``torch.sin``/``torch.cos``
+    (the oracle's rows on any device), in the same operations in the same order, so a
+    tensor row computes the environment's own numbers.
+    """
+    m_tot = c_m + p_m
+
+    def f(xd, th, thd):  # noqa: ANN001, ANN202
         s, c = sin(th), cos(th)
         denom = 4.0 * m_tot - 3.0 * p_m * c * c
         force = u - b * xd
@@ -129,7 +141,6 @@ def _rk4_scalar(
         thdd = (-3.0 * p_m * l * thd * thd * s * c + 6.0 * m_tot * g * s + 6.0 * force * c) / (l * denom)
         return xdd, thdd
 
-    x, xd, th, thd = (float(v) for v in state)
     for _ in range(n):
         a1, b1 = f(xd, th, thd)
         xd2, th2, thd2 = xd + 0.5 * h * a1, th + 0.5 * h * thd, thd + 0.5 * h * b1
@@ -138,11 +149,11 @@ def _rk4_scalar(
         a3, b3 = f(xd3, th3, thd3)
         xd4, th4, thd4 = xd + h * a3, th + h * thd3, thd + h * b3
         a4, b4 = f(xd4, th4, thd4)
-        x += (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
-        th += (h / 6.0) * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
-        xd += (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        thd += (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-    return np.array([x, xd, th, thd])
+        x = x + (h / 6.0) * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4)
+        th = th + (h / 6.0) * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4)
+        xd = xd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        thd = thd + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+    return x, xd, th, thd
 
 
 def energy(state: np.ndarray, params: Mapping[str, float], g: float = GRAVITY) -> float | np.ndarray:
