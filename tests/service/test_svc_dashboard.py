@@ -7,7 +7,7 @@ network is closed, so plotly.js must come from the service itself.
 
 Set ``CASRL_DASHBOARD_SCREENSHOT=docs/img/dashboard.png`` to keep the screenshot.
 
-The committed 8-method study (``docs/data/study/cartpole``, imported as ``casrl import``
+The committed study of 8 methods and the oracle (``docs/data/study/cartpole``, imported as ``casrl import``
 does) is read at 1400 px too: every chart's labels inside the chart, no two of its texts
 overlapping, every method drawn, and the summary's cells the same strings as
 ``summary.md`` and the terminal's table.  Set
@@ -86,7 +86,7 @@ def serving(settings: Settings) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory: pytest.TempPathFactory, redis_run_url: str) -> Iterator[tuple[str, str]]:
-    """(API URL, experiment id) of the committed 8-method cart-pole study, imported into a fresh store."""
+    """(API URL, experiment id) of the committed cart-pole study (8 methods and the oracle), imported into a fresh store."""
     tmp = tmp_path_factory.mktemp("study")
     url = f"sqlite:///{tmp / 'casrl.db'}"
     migrate(dbmod.get_engine(url))
@@ -304,7 +304,8 @@ def _table_cells(text: str, method: str) -> list[str]:
 
 
 def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> None:
-    """The committed 8-method study: one statistic in the three renderings, and every chart readable at 1400 px."""
+    """The committed study (8 methods and the oracle): one statistic in the three renderings, and every chart
+    readable at 1400 px."""
     if CHROMIUM is None or CHROMEDRIVER is None:
         require_or_skip("needs Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)")
     from selenium.webdriver.common.by import By
@@ -313,8 +314,9 @@ def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> No
     api, exp_id = study
     summary = httpx.get(f"{api}/experiments/{exp_id}/summary", timeout=60).json()
     methods = [m["method"] for m in summary["methods"]]
-    assert len(methods) == 8
+    assert len(methods) == 9 and "oracle" in methods
     markdown = httpx.get(f"{api}/experiments/{exp_id}/summary.md", timeout=60).text
+    markdown, ceiling_md = markdown.split("## Read against the ceiling")
     terminal = io.StringIO()
     Console(file=terminal, width=10_000).print(summary_table(summary))
 
@@ -326,15 +328,22 @@ def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> No
         driver.get(f"{api}/#/experiments/{exp_id}")
         ready = """const ids = ['curves-plot', 'heatmap-plot', 'model-error-plot'];
                    return ids.every(i => { const e = document.getElementById(i); return e && e.data && e._fullLayout; })
-                          && document.querySelectorAll('#summary tbody tr').length === 8"""
+                          && document.querySelectorAll('#summary tbody tr').length === 9"""
         wait.until(lambda d: d.execute_script(ready))
 
         # one statistic: the dashboard's cells are summary.md's and the terminal's, character for character
         for method in methods:
             shown = [td.text for td in driver.find_elements(By.CSS_SELECTOR, f'#summary tr[data-method="{method}"] td[data-stat]')]
             assert shown == _table_cells(markdown, method)[3:8] == _table_cells(terminal.getvalue(), method)[5:10], method
+            # the ceiling (the study holds oracle jobs): summary.md's second table, cell for cell
+            shown = [td.text for td in driver.find_elements(By.CSS_SELECTOR, f'#summary-ceiling tr[data-method="{method}"] td[data-stat]')]
+            assert shown == _table_cells(ceiling_md, method)[2:5], method
         headers = [th.text for th in driver.find_elements(By.CSS_SELECTOR, "#summary thead th")][2:]
         assert headers == _table_cells(markdown, "method")[3:8]  # the window in the headers: "adaptive return, last 10 %"
+        headers = [th.text for th in driver.find_elements(By.CSS_SELECTOR, "#summary-ceiling thead th")][2:]
+        assert headers == _table_cells(ceiling_md, "method")[2:5]
+        for table in ("summary", "summary-ceiling"):  # neither table runs past the page at 1400 px
+            assert driver.execute_script(f"return document.getElementById('{table}').getBoundingClientRect().right") <= 1400
         caption = driver.find_element(By.ID, "summary-caption").text
         assert "mean [95 % Student-t interval] (n seeds)" in caption and "last 10 %" in caption
         # the JavaScript copy of the rule, on values that stress it (exact ties, narrow intervals, percent)
@@ -359,8 +368,12 @@ def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> No
                     legend: [...c.querySelectorAll('.legend .traces')].map(e => e.textContent),
                     drawn: [...c.querySelectorAll('.scatterlayer .trace .js-line')].filter(p => (p.getAttribute('d') || '').length > 10).length}""")
         assert sorted(g for g, _, _ in curves["lines"]) == sorted(methods) and all(v is True and k > 0 for _, v, k in curves["lines"])
-        assert curves["smooth"] == "5" and curves["bands"] == 0 and curves["drawn"] == 8, curves
-        assert all(any(t.startswith(f"{m} (") for t in curves["legend"]) for m in methods), curves["legend"]
+        assert curves["smooth"] == "5" and curves["bands"] == 0 and curves["drawn"] == 9, curves
+        assert all(any(t.startswith(f"{m} (") for t in curves["legend"]) for m in methods if m != "oracle"), curves["legend"]
+        assert any(t.startswith("oracle: the ceiling (") for t in curves["legend"]), curves["legend"]
+        dash = driver.execute_script("""return document.getElementById('curves-plot').data
+            .filter(t => t.legendgroup === 'oracle' && t.fill !== 'toself').map(t => t.line.dash)""")
+        assert dash == ["dash"]  # the ceiling is drawn dashed, as in the figures
         _check_chart(driver, "curves-plot")
         # the legend switches a method off and on again
         visible = "return document.getElementById('curves-plot').data.filter(t => t.legendgroup === 'pets' && t.fill !== 'toself')[0].visible"
@@ -385,7 +398,7 @@ def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> No
         heat = _check_chart(driver, "heatmap-plot")
         titles = [t for t in heat if t["kind"] == "annotation"]
         assert sorted(t["text"] for t in titles) == sorted(methods)
-        assert len(driver.find_elements(By.CSS_SELECTOR, "#heatmap-plot .hm")) == 8
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#heatmap-plot .hm")) == 9
 
         # model error: a log axis, every method named, every stored value a visible bar
         error = _check_chart(driver, "model-error-plot")
@@ -396,8 +409,10 @@ def test_the_study_reads_at_1400px(study: tuple[str, str], tmp_path: Path) -> No
         assert me["types"] and set(me["types"]) == {"log"}, me
         assert me["values"] > 0 and me["bars"] == me["values"], me
         labels = {t["text"] for t in error if t["kind"] == "tick"}
-        assert {m if m != "pcpo" else "pcpo (no model)" for m in methods} <= labels, labels
-        assert "No model, so no error: pcpo." in driver.find_element(By.ID, "model-error-note").text
+        no_model = {"pcpo", "oracle"}  # PCPO is model-free; the oracle plans on the true dynamics
+        assert {m if m not in no_model else f"{m} (no model)" for m in methods} <= labels, labels
+        note = driver.find_element(By.ID, "model-error-note").text
+        assert "No model, so no error:" in note and all(m in note for m in no_model), note
 
         height = driver.execute_script(
             "return Math.ceil(document.querySelector('main').getBoundingClientRect().bottom + window.outerHeight - window.innerHeight)")

@@ -64,6 +64,12 @@ const SUMMARY_COLUMNS = [ // [statistic, header ({w}: the window), shown in perc
   ["eval_return", "eval return", false],
   ["eval_violation_rate", "eval violations", true],
 ];
+// summary_table.CEILING_COLUMNS: shown only for an experiment with oracle jobs (/summary's feasible_min is set)
+const CEILING_COLUMNS = [
+  ["normalized_return", "eval return / oracle", false],
+  ["normalized_final_return", "adaptive return / oracle, last {w}", false],
+  ["feasible_eval_return", "eval return, feasible cells", false],
+];
 const MAX_DECIMALS = 6;
 const CELL_KIND = "mean [95 % Student-t interval] (n seeds) of per-seed values";
 
@@ -256,19 +262,26 @@ function experimentView(root, id) {
   function renderSummary(s) {
     // the cells and headers of summary.md and of the terminal's table (GET /summary, one definition)
     const w = windowText(s.window);
-    summaryBox.replaceChildren(
-      el("table", { id: "summary" },
-        el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "finished/jobs"),
-          SUMMARY_COLUMNS.map(([, t]) => el("th", {}, t.replace("{w}", w))))),
-        el("tbody", {}, s.methods.map((m) => el("tr", { "data-method": m.method, "data-env": m.env },
-          methodCell(m, s.methods),
-          el("td", { class: "num" }, `${m.status.finished}/${m.seeds}`),
-          SUMMARY_COLUMNS.map(([k, , percent]) => el("td", { class: "num", "data-stat": k }, summaryCell(m[k], percent))))))),
+    const row = (m, columns) => columns.map(([k, , percent]) => el("td", { class: "num", "data-stat": k }, m[k] ? summaryCell(m[k], percent) : "–"));
+    const table = (id, columns) => el("table", { id },
+      el("thead", {}, el("tr", {}, el("th", {}, "method"), el("th", {}, "finished/jobs"),
+        columns.map(([, t]) => el("th", {}, t.replace("{w}", w))))),
+      el("tbody", {}, s.methods.map((m) => el("tr", { "data-method": m.method, "data-env": m.env },
+        methodCell(m, s.methods), el("td", { class: "num" }, `${m.status.finished}/${m.seeds}`), row(m, columns)))));
+    const parts = [
+      table("summary", SUMMARY_COLUMNS),
       el("div", { id: "summary-caption", class: "small muted" },
         `Per method: ${CELL_KIND}. Return is over the last ${w} of the planned adaptive episodes, early violations over `,
         `the first ${w}, violations are fractions of steps, and evaluation is over the grid's cells. `,
         "The same numbers as summary.md and casrl status."),
-    );
+    ];
+    if (s.feasible_min !== null && s.feasible_min !== undefined) { // an experiment with oracle jobs: summary.md's second table
+      parts.push(el("h3", {}, "Read against the ceiling"), table("summary-ceiling", CEILING_COLUMNS),
+        el("div", { id: "summary-ceiling-caption", class: "small muted" },
+          `Per method: ${CELL_KIND}, over each seed's feasible episodes only: those whose oracle return (the planner on the `,
+          `true dynamics, same seed and episode) is at least ${s.feasible_min}.`));
+    }
+    summaryBox.replaceChildren(...parts);
   }
 
   function renderCost(c) {
