@@ -53,7 +53,7 @@ def oracle_episode(overrides: dict[str, object], params: dict[str, float], seed:
 def play(env: CartPoleSwingUpEnv, act: Callable[[np.ndarray], np.ndarray], params: dict[str, float], seed: int) -> dict[str, float]:
     """One episode of ``act`` from the seed's start state: return, violations, the angle's range, ms per step."""
     obs, _ = env.reset(seed=seed, options={"params": params})
-    ret, cost, thetas, t0 = 0.0, 0, [], time.perf_counter()
+    ret, cost, thetas, t0, c0 = 0.0, 0, [], time.perf_counter(), time.process_time()
     for _ in range(env.episode_steps):
         obs, r, _, _, info = env.step(act(obs))
         ret += r
@@ -63,6 +63,8 @@ def play(env: CartPoleSwingUpEnv, act: Callable[[np.ndarray], np.ndarray], param
         "return": round(ret, 2), "violations": cost, "violation_rate": cost / env.episode_steps,
         "theta_min_deg": round(min(thetas), 1), "theta_max_deg": round(max(thetas), 1),
         "ms_per_step": round(1000 * (time.perf_counter() - t0) / env.episode_steps, 1),
+        # this process's CPU time: what a step costs on one core when other work shares the cores
+        "cpu_ms_per_step": round(1000 * (time.process_time() - c0) / env.episode_steps, 1),
     }
 
 
@@ -134,6 +136,7 @@ def main() -> None:
             "model_rows": sum(cem.populations()) * horizon,
             "learned_model_rows": particles * sum(cem.populations()) * horizon,
             "ms_per_step": round(float(np.mean([e["ms_per_step"] for e in eps])), 1),
+            "cpu_ms_per_step": round(float(np.mean([e["cpu_ms_per_step"] for e in eps])), 1),
         }
         if not args.no_old:
             old = [episode(cem, horizon, params, s) for s in range(args.seeds)]
@@ -141,6 +144,7 @@ def main() -> None:
                 print(f"  old path, seed {s}: {e}")
             out[name]["old_return"] = round(float(np.mean([e["return"] for e in old])), 2)
             out[name]["old_ms_per_step"] = round(float(np.mean([e["ms_per_step"] for e in old])), 1)
+            out[name]["old_cpu_ms_per_step"] = round(float(np.mean([e["cpu_ms_per_step"] for e in old])), 1)
             out[name]["speedup"] = round(out[name]["old_ms_per_step"] / max(out[name]["ms_per_step"], 1e-9), 1)
     if len(args.compare) >= 2:
         a, b = args.compare[:2]
