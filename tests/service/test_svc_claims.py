@@ -358,7 +358,8 @@ def test_methods_on_different_schedules_are_not_paired(client: TestClient, datab
 
 # ----------------------------------------------------------------------------- the study's specs
 @pytest.mark.parametrize(("path", "seeds", "methods"), [
-    ("examples/paper-cartpole.yaml", 5, {"casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml", "maml-no-pretrain", "pcpo"}),
+    ("examples/paper-cartpole.yaml", 5, {"casrl", "casrl-no-prior", "casrl-no-pretrain", "casrl-no-prioritized", "pets", "maml",
+                                         "maml-no-pretrain", "pcpo", "oracle"}),  # the oracle: the ceiling (issue 25)
     ("examples/paper-feeding.yaml", 3, {"casrl", "casrl-no-prior", "pets"}),
 ])
 def test_the_paper_specs_run_what_the_issue_asks(path: str, seeds: int, methods: set[str]) -> None:
