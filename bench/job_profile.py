@@ -59,6 +59,7 @@ from casrl.config import parse_set
 from casrl.registry import make_env, method_class
 from casrl.run import build_schedule, resolve_config
 from casrl.sinks import JsonlSink
+from planning import cpu_flags  # the same ISA flags as the planning bench
 
 #: the run loop's module (the package's ``casrl.run`` attribute is the function of that name)
 run_module = importlib.import_module("casrl.run")
@@ -72,16 +73,6 @@ SHORT = [
 ]
 #: the study's schedule (examples/paper-cartpole.yaml at the study preset)
 STUDY = {"random": 5, "mpc": 5, "constrained_mpc": 5, "adapt": 20, "eval": 27}
-
-
-def cpu_flags() -> list[str]:
-    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
-    except OSError:
-        return []
-    return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
 
 
 class Timers:

@@ -34,6 +34,7 @@ from casrl.config import PLANNER_PRESETS
 from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv, CartPoleTask, rk4_step
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
+from planning import cpu_flags  # the same ISA flags as the planning bench
 
 
 def oracle_episode(overrides: dict[str, object], params: dict[str, float], seed: int) -> dict[str, float]:
@@ -120,7 +121,7 @@ def main() -> None:
         print(json.dumps({"benchmark": "oracle_planner", **episode(cem, args.horizon, params, args.seed)}))
         return
     out: dict[str, dict[str, float]] = {}
-    print(f"cpu flags: {cpu_flags()} threads={torch.get_num_threads()} cpus={os.cpu_count()}")
+    print(f"cpu flags: {','.join(cpu_flags()) or 'unknown'} threads={torch.get_num_threads()} cpus={os.cpu_count()}")
     for name in args.compare:
         cem, horizon, particles = preset_planner(name, overrides)
         print(f"{name}: {cem.model_dump()} horizon={horizon} params={params} seeds={args.seeds}")
@@ -151,16 +152,6 @@ def main() -> None:
         out["ratio"] = {"return": round(out[b]["return"] / out[a]["return"], 3),
                         "model_rows": round(out[b]["learned_model_rows"] / out[a]["learned_model_rows"], 4)}
     print(json.dumps(out))
-
-
-def cpu_flags() -> str:
-    """The vector extensions this CPU offers (timings differ between AMX, AVX-512 and AVX2 hosts)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            flags = next((line.split(":", 1)[1].split() for line in fh if line.startswith("flags")), [])
-    except OSError:
-        return "unknown"
-    return ",".join(f for f in ("avx2", "avx512f", "amx_tile") if f in flags) or "none"
 
 
 if __name__ == "__main__":
