@@ -114,7 +114,7 @@ def rk4_trajectory_cpu(
 
 
 class CartPoleDynamics:
-    """The true model of one episode: ``next(states, actions)`` for ``(..., 4)`` float states.
+    """The true model of one episode: ``trajectory(state0, actions)`` for ``(..., 4)`` float states.
 
     Holds the simulator's constants (force scale, sub-steps, friction, gravity: the
     environment's constructor arguments) and the episode's hidden parameters, which
@@ -164,7 +164,3 @@ class CartPoleDynamics:
                 steps.append(s)
             out = torch.stack(steps)
         return torch.cat([state0.reshape(1, *shape), out.to(state0.dtype).reshape(H, *shape)])
-
-    def next(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """One step: next states in the input's dtype (actions in [-1, 1] are scaled to forces and clipped)."""
-        return self.trajectory(states, actions.unsqueeze(0))[1]

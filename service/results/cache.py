@@ -44,6 +44,11 @@ def _key(job: int, episode: int, cell: int) -> int:
     return (job << 44) | (episode << 20) | cell
 
 
+def row_keys(job: np.ndarray, episode: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """:func:`_key` of every row at once (int64)."""
+    return (job.astype(np.int64) << 44) | (episode.astype(np.int64) << 20) | cell.astype(np.int64)
+
+
 class Column:
     """One (phase, metric) of one experiment: growable arrays and a first-write-wins key set."""
 
@@ -83,8 +88,7 @@ class Column:
         end = self.size + n
         self.job[self.size : end], self.episode[self.size : end] = job, episode
         self.cell[self.size : end], self.value[self.size : end] = cell, value
-        keys = (job.astype(np.int64) << 44) | (episode.astype(np.int64) << 20) | cell.astype(np.int64)
-        self._keys.update(keys.tolist())
+        self._keys.update(row_keys(job, episode, cell).tolist())
         self.size = end
 
     def snapshot(self) -> ColumnView:

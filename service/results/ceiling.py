@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.core.queries import JobState
-from service.results.cache import ColumnView
+from service.results.cache import ColumnView, row_keys
 
 ORACLE_METHOD = "oracle"
 #: the metrics this module derives from ``return``
@@ -45,8 +45,6 @@ class CeilingCounts:
     feasible: dict[int, int] = field(default_factory=dict)
     infeasible: dict[int, int] = field(default_factory=dict)
     unpaired: dict[int, int] = field(default_factory=dict)
-    #: job code -> the oracle job's code it is read against
-    partner: dict[int, int] = field(default_factory=dict)
 
     def of(self, codes: list[int]) -> dict[str, int]:
         return {
@@ -56,10 +54,6 @@ class CeilingCounts:
         }
 
 
-def _keys(view: ColumnView, job: np.ndarray) -> np.ndarray:
-    return (job.astype(np.int64) << 44) | (view.episode.astype(np.int64) << 20) | view.cell.astype(np.int64)
-
-
 def partners(jobs: list[JobState], job_index: dict[str, int], phase: str) -> dict[int, int]:
     """Job code -> the code of the oracle job of the same env, seed and ``phase`` schedule.
 
@@ -67,56 +61,46 @@ def partners(jobs: list[JobState], job_index: dict[str, int], phase: str) -> dic
     """
     from service.results.jobs import schedule_key
 
+    jobs = [j for j in jobs if j.id in job_index]
+    if not any(j.method == ORACLE_METHOD for j in jobs):
+        return {}
+    key = {j.id: (j.env, j.seed, schedule_key(j, phase)) for j in jobs}  # each job's config read once
     oracles: dict[tuple[str, int, str], JobState] = {}
     for j in jobs:
-        if j.method != ORACLE_METHOD or j.id not in job_index:
-            continue
-        key = (j.env, j.seed, schedule_key(j, phase))
-        if key not in oracles or (j.status == "finished" and oracles[key].status != "finished"):
-            oracles[key] = j
-    out: dict[int, int] = {}
-    if not oracles:
-        return out
-    for j in jobs:
-        o = oracles.get((j.env, j.seed, schedule_key(j, phase)))
-        if o is not None and j.id in job_index:
-            out[job_index[j.id]] = job_index[o.id]
-    return out
+        if j.method == ORACLE_METHOD and (
+            key[j.id] not in oracles or (j.status == "finished" and oracles[key[j.id]].status != "finished")
+        ):
+            oracles[key[j.id]] = j
+    return {job_index[j.id]: job_index[oracles[key[j.id]].id] for j in jobs if key[j.id] in oracles}
 
 
 def derive(
     returns: ColumnView, jobs: list[JobState], job_index: dict[str, int], phase: str, feasible_min: float = FEASIBLE_MIN
 ) -> tuple[dict[str, ColumnView], CeilingCounts]:
-    """The three ceiling columns of one phase from its ``return`` column, and the episode counts."""
-    counts = CeilingCounts()
+    """The ceiling columns of one phase (:data:`CEILING_METRICS`) from its ``return`` column, and the counts."""
     pair = partners(jobs, job_index, phase)
-    counts.partner = pair
-    empty = ColumnView(*(np.empty(0, dtype=a.dtype) for a in (returns.job, returns.episode, returns.cell, returns.value)))
-    if not pair or not len(returns.value):
-        for code in {int(c) for c in returns.job.tolist()}:
-            counts.unpaired[code] = int((returns.job == code).sum())
-        return {name: empty for name in CEILING_METRICS}, counts
-    codes = np.full(int(max(returns.job.max(), max(pair)) + 1), -1, dtype=np.int64)
-    for job, oracle in pair.items():
-        codes[job] = oracle
-    oracle_code = codes[returns.job]
-    is_oracle_row = np.isin(returns.job, np.array(sorted(set(pair.values())), dtype=np.int64))
-    okeys = _keys(returns, returns.job)[is_oracle_row]
-    ovals = returns.value[is_oracle_row]
-    order = np.argsort(okeys, kind="stable")
-    okeys, ovals = okeys[order], ovals[order]
-    want = _keys(returns, np.maximum(oracle_code, 0))
-    pos = np.searchsorted(okeys, want)
-    pos_ok = pos < len(okeys)
-    hit = (oracle_code >= 0) & pos_ok & (okeys[np.minimum(pos, max(len(okeys) - 1, 0))] == want if len(okeys) else False)
-    ceiling = np.where(hit, ovals[np.minimum(pos, max(len(ovals) - 1, 0))] if len(ovals) else np.nan, np.nan)
+    n = len(returns.value)
+    hit = np.zeros(n, dtype=bool)
+    ceiling = np.full(n, np.nan)
+    if pair and n:
+        codes = np.full(int(max(returns.job.max(), max(pair)) + 1), -1, dtype=np.int64)
+        codes[list(pair)] = list(pair.values())
+        oracle_code = codes[returns.job]
+        of_oracle = np.isin(returns.job, np.array(sorted(set(pair.values())), dtype=np.int64))
+        okeys = row_keys(returns.job, returns.episode, returns.cell)[of_oracle]
+        order = np.argsort(okeys, kind="stable")
+        okeys, ovals = okeys[order], returns.value[of_oracle][order]
+        if len(okeys):
+            # each row's own (episode, cell) looked up in its oracle job's rows
+            want = row_keys(np.maximum(oracle_code, 0), returns.episode, returns.cell)
+            pos = np.minimum(np.searchsorted(okeys, want), len(okeys) - 1)
+            hit = (oracle_code >= 0) & (okeys[pos] == want)
+            ceiling = np.where(hit, ovals[pos], np.nan)
     feasible = hit & np.isfinite(ceiling) & (ceiling >= feasible_min)
-    infeasible = hit & ~feasible
-    for code in {int(c) for c in returns.job.tolist()}:
-        mine = returns.job == code
-        counts.feasible[code] = int((mine & feasible).sum())
-        counts.infeasible[code] = int((mine & infeasible).sum())
-        counts.unpaired[code] = int((mine & ~hit).sum())
+    counts = CeilingCounts()
+    for name, mask in (("feasible", feasible), ("infeasible", hit & ~feasible), ("unpaired", ~hit)):
+        per_job = np.bincount(returns.job[mask], minlength=int(returns.job.max()) + 1 if n else 0)
+        getattr(counts, name).update({int(c): int(per_job[c]) for c in np.unique(returns.job)})
 
     def view(mask: np.ndarray, values: np.ndarray) -> ColumnView:
         return ColumnView(returns.job[mask], returns.episode[mask], returns.cell[mask], values[mask])
