@@ -247,7 +247,7 @@ def _write_atomically(directory: Path, name: str, blob: bytes) -> None:
             os.unlink(tmp)
 
 
-def _aside_name(exists: Any, name: str) -> str:
+def aside_name(exists: Any, name: str) -> str:
     """``name.corrupt``, or ``name.corrupt-2``... when an earlier one was set aside under that name."""
     target, n = name + CORRUPT_SUFFIX, 1
     while exists(target):
@@ -306,6 +306,6 @@ class DirectoryCheckpointStore:
 
     def set_aside(self, episode: int, reason: str) -> None:
         name = checkpoint_file(episode)
-        target = _aside_name(lambda n: (self.dir / n).exists(), name)
+        target = aside_name(lambda n: (self.dir / n).exists(), name)
         os.replace(self.dir / name, self.dir / target)
         log.warning("checkpoint %s set aside as %s: %s", self.dir / name, target, reason)

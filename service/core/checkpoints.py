@@ -18,7 +18,7 @@ import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from casrl.checkpoint import CHECKPOINT_NAME, CORRUPT_SUFFIX, checkpoint_file
+from casrl.checkpoint import CHECKPOINT_NAME, aside_name, checkpoint_file
 from service.core.artifacts import ArtifactStore, safe_component
 from service.core.fencing import Superseded
 
@@ -60,11 +60,7 @@ class FsspecCheckpointStore:
     def set_aside(self, episode: int, reason: str) -> str:
         """Renames checkpoint ``episode`` to ``ckpt-….pt.corrupt`` (kept, never a candidate again); returns the new name."""
         name = checkpoint_file(episode)
-        names = set(self.artifacts.list(self._dir))
-        target, n = name + CORRUPT_SUFFIX, 1
-        while target in names:
-            n += 1
-            target = f"{name}{CORRUPT_SUFFIX}-{n}"
+        target = aside_name(set(self.artifacts.list(self._dir)).__contains__, name)
         self.artifacts.move((*self._dir, name), (*self._dir, target))
         log.warning("checkpoint %s of job %s set aside as %s: %s", name, self.job_id, target, reason)
         return target
@@ -98,7 +94,6 @@ class CoveredCheckpoints:
         self.current = current
         self.on_set_aside = on_set_aside
         self.resumed_from: int | None = None
-        self.set_aside_episodes: list[int] = []
 
     def save(self, episode: int, blob: bytes) -> None:
         if not self.current():
@@ -124,7 +119,6 @@ class CoveredCheckpoints:
         if not self.current():
             raise Superseded(f"setting aside checkpoint {episode} of a superseded execution")
         target = self.inner.set_aside(episode, reason)
-        self.set_aside_episodes.append(episode)
         if self.on_set_aside is not None:
             self.on_set_aside(episode, checkpoint_file(episode), target, reason)
 

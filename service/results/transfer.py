@@ -66,7 +66,7 @@ from casrl.run import PHASES
 from service.core import jobs as transitions
 from service.core.artifacts import ArtifactStore, safe_component
 from service.core.checkpoints import CHECKPOINT_NAME, checkpoint_file
-from service.core.contract import run_key
+from service.core.contract import resolved_config, run_key
 from service.core.db import Database
 from service.core.events import append_event, append_events
 from service.core.models import Episode, Experiment, Job, Metric
@@ -205,8 +205,6 @@ def _checkpoint_store(job: Job, artifacts: ArtifactStore) -> Any:
 
 def _newest_intact(store: Any) -> tuple[int, bytes] | None:
     """The newest checkpoint whose checksum verifies: a torn one is not shipped to another machine."""
-    from casrl.checkpoint import checkpoint_file
-
     for episode, blob in store.newest_first():
         try:
             unseal(blob, checkpoint_file(episode))
@@ -347,9 +345,7 @@ def _inside(root: Path, rel: Any) -> Path:
     refused = ExportError(f"{MANIFEST} lists {str(rel)[:200]!r}, which is not a plain file of the export")
     if not isinstance(rel, str) or not _EXPORT_FILE.match(rel):
         raise refused
-    parts = rel.split("/")
-    if any(p in ("", ".", "..") for p in parts):
-        raise refused
+    parts = rel.split("/")  # no empty, "." or ".." part: _EXPORT_FILE's names start with a letter or digit
     path = root
     for part in parts:
         path = path / part
@@ -495,12 +491,9 @@ def _check_foreign_config(prefix: str, j: dict[str, Any], run: Any, config: Any)
 
     from casrl.config import Config
     from casrl.registry import method_class
-    from service.core.contract import run_key
     from service.experiments.spec import SpecError
 
     if j.get("run_key") == run_key(run):
-        from service.core.contract import resolved_config
-
         where = _difference(config, resolved_config(run)) or "config"
         raise ExportError(f"{prefix}config.{where}: not what its run_spec resolves to, though its run key is this library's")
     try:
