@@ -234,22 +234,21 @@ class CASRL(ModelBasedMethod):
             # no pre-training: standardise g's inputs and targets by the first adaptive episode
             x = self.model_input(episode.obs, episode.act)
             self.h.in_norm.fit(x), self.h.out_norm.fit(episode.next_obs - episode.obs)
-        self.replay.add(self._cache_xy(episode))
-        refit = self.refit_h() if self.cfg.ensemble.refit_in_adapt else {}
+        refit_on = self.cfg.ensemble.refit_in_adapt
+        self.replay.add(episode if refit_on else self._cache_xy(episode))  # a refit computes every episode's anew
+        refit = self.refit_h() if refit_on else {}
         return {**refit, **self.train_g(self.replay.episodes, self.adapt_updates())}
 
     def refit_h(self) -> dict[str, float]:
-        """``ensemble.refit_in_adapt``: h learns on T_pre and every adaptive episode, as PETS's does.
+        """``ensemble.refit_in_adapt``: h learns on T_pre and g's replay of adaptive episodes (the last
+        ``anp.replay_episodes``), as PETS's does.
 
         A deviation from the paper, which freezes h after T_pre: here the prior keeps
         learning and g learns the residual of the *current* h, so every replayed episode's
         residual targets (and g's inputs, standardised by h's refitted normaliser) are
         computed again against the new h before g's updates.
         """
-        both = EpisodicReplay(capacity=10**9)
-        for e in self.pretrain_data.episodes + self.replay.episodes:
-            both.add(e)
-        info = self.fit_h(both)
+        info = self.fit_h_on(self.pretrain_data.episodes + self.replay.episodes)
         for e in self.replay.episodes:
             self._cache_xy(e)
         return info

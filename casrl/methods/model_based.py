@@ -256,6 +256,14 @@ class ModelBasedMethod(ContextRecorder, Method):
                     out[f"h_holdout_mse_{name}"] = self.h.evaluate(x[hold][mask.to(x.device)], y[hold][mask.to(y.device)])[1]
         return out
 
+    def fit_h_on(self, episodes: list[Episode]) -> dict[str, float]:
+        """h refitted on ``episodes`` (T_pre's and adaptive ones): PETS after every adaptive episode,
+        CASRL with ``ensemble.refit_in_adapt``."""
+        both = EpisodicReplay(capacity=10**9)
+        for e in episodes:
+            both.add(e)
+        return self.fit_h(both)
+
     def end_pretrain_episode(self, episode: Episode) -> dict[str, float]:
         self.pretrain_data.add(episode)
         self.pretrain_episodes_done += 1

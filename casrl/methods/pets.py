@@ -37,10 +37,7 @@ class PETS(ModelBasedMethod):
         if phase == "eval":
             return {}
         self.adapt_data.add(episode)
-        both = EpisodicReplay(capacity=10**9)
-        for e in self.pretrain_data.episodes + self.adapt_data.episodes:
-            both.add(e)
-        return self.fit_h(both)
+        return self.fit_h_on(self.pretrain_data.episodes + self.adapt_data.episodes)
 
     def prediction_errors(self, episode: Episode) -> tuple[float, float]:
         return self.h_prediction_errors(episode)
