@@ -74,7 +74,7 @@ class EnsembleConfig(_Strict):
         "sigmas for h and for g, which reads h's standardised inputs (docs/feeding.md)"
     )
     refit_in_adapt: bool = Field(
-        False, description="CASRL: refit h on T_pre plus every adaptive episode after each one, as PETS does, and let g "
+        False, description="CASRL: refit h on T_pre plus g's replay of adaptive episodes (the last anp.replay_episodes) after each one, as PETS does, and let g "
         "learn the residual of the current h (a deviation: the paper freezes h after T_pre; docs/probes.md)"
     )
     delta_std_floor: float | None = Field(
