@@ -38,6 +38,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -57,6 +58,10 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+class Interrupted(Exception):
+    """Ctrl-C or SIGTERM arrived while the stack was starting."""
 
 
 class StartError(RuntimeError):
@@ -266,7 +271,12 @@ class Stack:
         out.close()
         child.started_at = time.monotonic()
 
-    def start(self, timeout: float = 90.0) -> None:
+    def start(self, timeout: float = 90.0, abort: threading.Event | None = None) -> None:
+        """Starts Redis (embedded unless one answers), the API and the workers; returns once the API is healthy.
+
+        ``abort`` set (Ctrl-C or SIGTERM during start-up) raises :class:`Interrupted` at the
+        next poll, so the caller's clean-up stops whatever has started.
+        """
         self.settings.data_dir.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(parents=True, exist_ok=True)
         self.redis_url = self._start_redis()
@@ -303,6 +313,8 @@ class Stack:
                     log_path = self.logs / f"{child.slot}.log"
                     raise StartError(f"{child.slot} exited with {child.proc.returncode} during start-up",
                                      log_cause(log_path, child.log_start), log_path)
+            if abort is not None and abort.is_set():
+                raise Interrupted("stopped during start-up")
             if time.monotonic() > deadline:
                 api = self.children[0]
                 raise StartError("the API did not become healthy in time", log_cause(self.logs / "api.log", api.log_start),
@@ -382,21 +394,6 @@ class Stack:
             self._note(f"released {[d.job_id for d in deliveries]} held by {worker}")
         return [d.job_id for d in deliveries]
 
-    def wait(self) -> None:
-        """Blocks until SIGINT or SIGTERM; children are supervised meanwhile."""
-        stop = threading.Event()
-
-        def handler(signum: int, frame: object) -> None:
-            stop.set()
-
-        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            while not stop.wait(0.5):
-                pass
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-
     # ------------------------------------------------------------------ stop
     def stop(self, grace: float = 30.0) -> None:
         self._halt.set()
@@ -436,26 +433,57 @@ class Stack:
 
 
 def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[str], int] | None = None) -> int:
-    """Runs the stack until Ctrl-C, or, with ``then``, until ``then(api_url)`` returns."""
+    """Runs the stack until Ctrl-C or SIGTERM, or, with ``then``, until ``then(api_url)`` returns.
+
+    The signal handlers only set an event; they never raise.  An exception raised from a
+    handler lands wherever the main thread happens to be (inside httpx's pool, rich's live
+    display, a finaliser), and one swallowed there once left ``up --submit`` waiting for a
+    job no worker would run.  So ``then`` runs on its own thread and the main thread does
+    nothing but wait for the event, then stops the stack.
+
+    Returns ``then``'s code; a signal during ``then`` returns 128 + the signal's number (the
+    submission did not finish); a signal without ``then`` is the normal way to stop: 0.
+    """
     stack = Stack(settings, workers=workers, port=port)
-    code = 0
+    stop = threading.Event()
+    received: list[int] = []
+    outcome: dict[str, Any] = {}
 
-    def _terminate(signum: int, frame: object) -> None:
-        # without this, SIGTERM ends the process before `finally` and orphans the children
-        raise SystemExit(128 + signum)
+    def _handler(signum: int, frame: object) -> None:
+        received.append(signum)
+        stop.set()
 
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    def _run_then() -> None:
+        assert then is not None
+        try:
+            outcome["code"] = then(stack.api_url)
+        except BaseException as exc:  # noqa: BLE001 - re-raised on the main thread, after the clean-up
+            outcome["error"] = exc
+        finally:
+            stop.set()
+
+    previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stack.start()
+        try:
+            stack.start(abort=stop)
+        except Interrupted:
+            return 128 + received[0]
         print(f"casrl up: API {stack.api_url}  workers {workers}  data {Path(settings.data_dir).resolve()}", flush=True)
-        if then is not None:
-            code = then(stack.api_url)
-        else:
+        if then is None:
             print("Ctrl-C stops everything.", flush=True)
-            stack.wait()
+        else:
+            threading.Thread(target=_run_then, name="casrl-up-then", daemon=True).start()
+        while not stop.wait(0.5):
+            pass
+        if received:
+            return 0 if then is None else 128 + received[0]
+        if "error" in outcome:
+            raise outcome["error"]
+        return int(outcome.get("code", 0))
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second TERM must not interrupt the clean-up
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)  # a second signal must not interrupt the clean-up
         stack.stop()
-        signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
         print("casrl up: stopped", flush=True)
-    return code

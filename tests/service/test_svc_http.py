@@ -151,6 +151,24 @@ def test_sigterm_during_up_submit_stops_every_child(tmp_path: Path) -> None:
     _assert_all_stopped(descendants, out)
 
 
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_sigterm_during_up_start_stops_every_child(tmp_path: Path) -> None:
+    # TERM while the API is still starting: start-up ends at its next poll and the clean-up stops what had started
+    port = free_port()
+    up = _spawn_up(tmp_path, "--workers", "1", "--port", str(port))
+    try:
+        wait_until(lambda: len(_children(up.pid)) >= 2, timeout=60, interval=0.05, what="casrl up's first children")
+        descendants = _children(up.pid)
+        assert not _healthy(port), "the API answered before the signal: this test needs it still starting"
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        out = _reap(up)
+    assert "casrl up: stopped" in out
+    _assert_all_stopped(descendants, out)
+
 def _healthy(port: int) -> bool:
     try:
         return httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200
