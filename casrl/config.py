@@ -133,11 +133,19 @@ class PretrainConfig(_Strict):
 
 
 class EvalConfig(_Strict):
+    added_later = frozenset({"lockstep"})
+
     mode: Literal["grid", "sample"] = "grid"
     grid_size: int | dict[str, int] = 3
     grid_axes: list[str] | None = None
     episodes_per_cell: int = Field(1, ge=1)
     sample_episodes: int = Field(10, ge=0, description="fresh T_adapt episodes in 'sample' mode")
+    lockstep: bool = Field(
+        False,
+        description="run the evaluation episodes together, one batched plan per control step for all of them, each "
+        "with its own environment, context, warm start and random stream (seeded by seed and evaluation index); "
+        "model-based methods only, others evaluate in sequence (docs/lockstep.md)",
+    )
 
 
 class Config(_Strict):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -78,6 +78,38 @@ def build_schedule(cfg: Config, env: str, seed: int, pretrains: bool) -> list[Ep
     return plans
 
 
+@dataclass
+class _Trace:
+    """One episode as it is played: its transitions, return and planning time so far."""
+
+    obs: list[np.ndarray] = field(default_factory=list)
+    act: list[np.ndarray] = field(default_factory=list)
+    next: list[np.ndarray] = field(default_factory=list)
+    unsafe: list[bool] = field(default_factory=list)
+    reward: float = 0.0
+    plan_s: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def add(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float, unsafe: bool,
+            info: dict[str, Any]) -> None:
+        self.obs.append(obs), self.act.append(action), self.next.append(next_obs), self.unsafe.append(unsafe)
+        self.reward += float(reward)
+        self.info = info
+
+
+def _plan_action(act: Callable[[], Any], plan: EpisodePlan, should_stop: Callable[[], bool] | None) -> Any:
+    if should_stop is not None and should_stop():
+        raise RunStopped(f"stopped during {plan.phase} episode {plan.index}")
+    try:
+        # the planner polls should_stop between CEM iterations and horizon steps too (a few
+        # times a second at most): at a large population one control step takes minutes,
+        # a cancel must not wait for it
+        with stop_check(throttled(should_stop, PLANNER_POLL_S)):
+            return act()
+    except PlanningStopped:
+        raise RunStopped(f"stopped while planning in {plan.phase} episode {plan.index}") from None
+
+
 def run_episode(
     env: Any, method: Method, plan: EpisodePlan, should_stop: Callable[[], bool] | None
 ) -> dict[str, Any]:
@@ -85,47 +117,81 @@ def run_episode(
     obs, _ = env.reset(seed=plan.env_seed, options={"params": plan.params})
     method.reveal(plan.params)
     method.begin_episode(plan.phase)
-    obs_l, act_l, next_l, unsafe_l = [], [], [], []
-    total_reward, plan_s = 0.0, 0.0
+    trace = _Trace()
     while True:
-        if should_stop is not None and should_stop():
-            raise RunStopped(f"stopped during {plan.phase} episode {plan.index}")
         t0 = time.perf_counter()
-        try:
-            # the planner polls should_stop between CEM iterations and horizon steps too (a few
-            # times a second at most): at a large population one control step takes minutes,
-            # a cancel must not wait for it
-            with stop_check(throttled(should_stop, PLANNER_POLL_S)):
-                action = method.act(obs, plan.phase)
-        except PlanningStopped:
-            raise RunStopped(f"stopped while planning in {plan.phase} episode {plan.index}") from None
-        plan_s += time.perf_counter() - t0
+        action = _plan_action(lambda: method.act(obs, plan.phase), plan, should_stop)
+        trace.plan_s += time.perf_counter() - t0
         next_obs, reward, terminated, truncated, info = env.step(action)
         unsafe = bool(info["cost"] > 0)
         method.observe(obs, action, next_obs, unsafe)
-        obs_l.append(obs), act_l.append(action), next_l.append(next_obs), unsafe_l.append(unsafe)
-        total_reward += float(reward)
+        trace.add(obs, action, next_obs, reward, unsafe, info)
         obs = next_obs
         if terminated or truncated:
             break
+    return _episode_record(env, method, plan, trace, time.perf_counter() - start)
+
+
+def run_lockstep(
+    envs: list[Any], method: Method, plans: list[EpisodePlan], seed: int, should_stop: Callable[[], bool] | None
+) -> list[dict[str, Any]]:
+    """``eval.lockstep``: the evaluation episodes ``plans`` played together, one ``act_many`` per control step.
+
+    Each episode has its own environment (``envs``) and its own method state
+    (:meth:`Method.lockstep_cells`), with a random stream seeded by (seed, evaluation
+    index), so its numbers do not depend on which episodes run beside it or on their
+    order, up to the float order of the batched matmuls.  An episode that ends leaves the
+    batch.  The records come back in schedule order once every episode has ended; a
+    stop abandons them all, and a resumed run plays the group again, the same way.
+    Wall and planning time are each episode's share of the batch's.
+    """
+    start = time.perf_counter()
+    cells = method.lockstep_cells([_seed(seed, 3, p.index) for p in plans])
+    obs = [env.reset(seed=p.env_seed, options={"params": p.params})[0] for env, p in zip(envs, plans)]
+    traces = [_Trace() for _ in plans]
+    active = list(range(len(plans)))
+    while active:
+        t0 = time.perf_counter()
+        here = [cells[i] for i in active]
+        batch = np.stack([obs[i] for i in active])
+        actions = _plan_action(lambda: method.act_many(here, batch, "eval"), plans[active[0]], should_stop)
+        share = (time.perf_counter() - t0) / len(active)
+        still = []
+        for action, i in zip(actions, active):
+            next_obs, reward, terminated, truncated, info = envs[i].step(action)
+            unsafe = bool(info["cost"] > 0)
+            method.observe_cell(cells[i], obs[i], action, next_obs, unsafe)
+            traces[i].add(obs[i], action, next_obs, reward, unsafe, info)
+            traces[i].plan_s += share
+            obs[i] = next_obs
+            if not (terminated or truncated):
+                still.append(i)
+        active = still
+    wall = (time.perf_counter() - start) / len(plans)
+    return [_episode_record(env, method, p, t, wall) for env, p, t in zip(envs, plans, traces)]
+
+
+def _episode_record(env: Any, method: Method, plan: EpisodePlan, trace: _Trace, wall_s: float) -> dict[str, Any]:
+    """The episode's metrics record; the method learns from the episode here (after its prediction errors)."""
     episode = Episode(
-        torch.as_tensor(np.stack(obs_l), dtype=torch.float32),
-        torch.as_tensor(np.stack(act_l), dtype=torch.float32),
-        torch.as_tensor(np.stack(next_l), dtype=torch.float32),
-        torch.as_tensor(unsafe_l, dtype=torch.bool),
+        torch.as_tensor(np.stack(trace.obs), dtype=torch.float32),
+        torch.as_tensor(np.stack(trace.act), dtype=torch.float32),
+        torch.as_tensor(np.stack(trace.next), dtype=torch.float32),
+        torch.as_tensor(trace.unsafe, dtype=torch.bool),
     )
     steps = len(episode)
     mse_safe, mse_unsafe = method.prediction_errors(episode)  # before learning from it
     train_info = method.end_episode(episode, plan.phase)
     violations = int(episode.unsafe.sum())
+    info = trace.info
     metrics = {
-        "return": total_reward,
+        "return": trace.reward,
         "violation_rate": violations / steps,
         "violation_count": float(violations),
         "mse_safe": mse_safe,
         "mse_unsafe": mse_unsafe,
-        "planning_ms": 1000.0 * plan_s / steps,
-        "wall_s": time.perf_counter() - start,
+        "planning_ms": 1000.0 * trace.plan_s / steps,
+        "wall_s": wall_s,
         "steps": float(steps),
         **{k: float(v) for k, v in train_info.items()},
         # the task's own outcome counts (feeding: food delivered and spilled), from the last step's info
@@ -225,9 +291,30 @@ def run(
                 if on_episode is not None:
                     on_episode(r, i + 1, len(schedule))
     pretrain_records: list[dict[str, Any]] = []
+    lockstep = cfg.eval.lockstep and cls.lockstep
     try:
-        for k in range(done, len(schedule)):
+        k = done
+        while k < len(schedule):
             plan = schedule[k]
+            if lockstep and plan.phase == "eval":
+                # the evaluation phase ends the schedule: its remaining episodes, together
+                group = schedule[k:]
+                assert all(p.phase == "eval" for p in group), "evaluation is the last phase"
+                envs = [make_env(run_spec.env, cfg.env.episode_steps, **cfg.env.kwargs) for _ in group]
+                try:
+                    records = run_lockstep(envs, method, group, run_spec.seed, should_stop)
+                finally:
+                    for e in envs:
+                        e.close()
+                method.end_phase("eval")
+                sink.write(records)
+                k += len(group)
+                save(k)
+                for i, record in enumerate(records):
+                    summary["eval"].append(record["metrics"])
+                    if on_episode is not None:
+                        on_episode(record, k - len(group) + i + 1, len(schedule))
+                continue
             record = run_episode(env, method, plan, should_stop)
             last_of_phase = k + 1 == len(schedule) or schedule[k + 1].phase != plan.phase
             if plan.phase == "pretrain":
@@ -241,6 +328,7 @@ def run(
             summary[plan.phase].append(record["metrics"])
             if on_episode is not None:
                 on_episode(record, k + 1, len(schedule))
+            k += 1
     finally:
         env.close()
 

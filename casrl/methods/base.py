@@ -67,6 +67,22 @@ class Method(ABC):
     @abstractmethod
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray: ...
 
+    # ---- lockstep evaluation (eval.lockstep) ------------------------------------------
+    #: True when the method can evaluate several episodes together (:meth:`lockstep_cells`)
+    lockstep: ClassVar[bool] = False
+
+    def lockstep_cells(self, seeds: list[int]) -> list[Any]:
+        """One independent evaluation state per episode (context, warm start, random stream from its seed)."""
+        raise NotImplementedError(f"{self.name} does not evaluate in lockstep")
+
+    def act_many(self, cells: list[Any], obs: np.ndarray, phase: str) -> np.ndarray:
+        """``(B, A)`` actions for the ``(B, D)`` states of ``cells``, planned together."""
+        raise NotImplementedError(f"{self.name} does not evaluate in lockstep")
+
+    def observe_cell(self, cell: Any, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, unsafe: bool) -> None:
+        """:meth:`observe` for one lockstep cell."""
+        raise NotImplementedError(f"{self.name} does not evaluate in lockstep")
+
     def observe(self, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, unsafe: bool) -> None:
         """Record a transition of the current episode (the context)."""
 

@@ -18,7 +18,7 @@ from casrl.buffer import Episode, EpisodicReplay, split_context_target
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import masked_mse
-from casrl.methods.model_based import ModelBasedMethod
+from casrl.methods.model_based import LockstepCell, ModelBasedMethod
 from casrl.models.anp import ANP, ANPContext
 from casrl.planning.rollout import JointStep, StepFn
 
@@ -214,6 +214,82 @@ class CASRL(ModelBasedMethod):
             else:
                 resid, sigma = decode.head(fan(decode.attention(xd)), fan(xd), zb=rows_z(m))
             return add_residual(nxt, resid, sigma, m)
+
+        return JointStep(step, first if pc.first_step_once else None)
+
+    def plans_with_prior(self) -> bool:
+        return self.cfg.planner.prior_constraint
+
+    def lockstep_step(self, cells: list[LockstepCell]) -> StepFn:
+        """:meth:`learned_step` for ``B`` cells at once: h and g's MLPs over every cell's rows, g's
+        cross-attention per cell against that cell's context, each cell's z from its own generator.
+
+        The planner lays the cells out cell-major within each member's rows (``plan_many``), so
+        a step's ``m`` learned rows per member are ``B`` equal blocks.  Lockstep rollouts carry
+        no noise (``validate_config``), so g returns its mean residual in raw units.
+        """
+        if not self.g_ready:
+            return self.h_step()
+        layout = self.planner.layout
+        E, per, B = layout.members, layout.learned_per, len(cells)
+        pc = self.cfg.planner
+        pops = self.cfg.cem.populations()
+        crn = pc.common_random_numbers
+        n_z = E * per if crn else E * max(pops) * per
+        dtype = self.planner.compute_dtype
+        std = self.h.out_norm.std
+        decs, zbs = [], []
+        for cell in cells:
+            with self.as_cell(cell):
+                ctx = self.context()
+            z = self.g.sample_z(ctx, n_z, generator=cell.generator)[0].view(E, 1 if crn else max(pops), per, -1)
+            z_flat = z.reshape(-1, z.shape[-1])
+            dec = self.g.planning_decoder(ctx, z_flat, dtype, out_scale=std)
+            if dec.generic:
+                raise AssertionError("a lockstep cell's context is one unmasked set")
+            decs.append(dec)
+            zbs.append(dec.z_bias(z_flat).view(*z.shape[:3], -1))
+        if len({d.ctx.empty for d in decs}) != 1:
+            raise AssertionError("lockstep cells have contexts of different lengths")
+        zb_all = torch.stack(zbs, 1)  # (E, B, 1 or max pop, per, hidden)
+        view = self.planning_view()
+        head, empty = decs[0], decs[0].ctx.empty  # the decoder's weights are the same in every cell's
+        z_rows: dict[int, torch.Tensor] = {}
+
+        def rows_zb(m: int) -> torch.Tensor:
+            """The decoder's z bias for ``E * m`` learned rows: member, then cell, candidate, particle."""
+            if m not in z_rows:
+                pop = m // (B * per)
+                z = zb_all.expand(E, B, pop, per, -1) if crn else zb_all[:, :, :pop]
+                z_rows[m] = z.reshape(E * m, -1).to(dtype)
+            return z_rows[m]
+
+        def attend(xd: torch.Tensor, lead: int) -> torch.Tensor:
+            """Cross-attention of ``(lead * B * n, in)`` rows, laid out (lead, cell, n), each against its cell's context."""
+            if empty:
+                return xd.new_zeros(xd.shape[0], self.g.det_dim, dtype=torch.float32)
+            q = head.queries(xd).view(lead, B, -1, head.model.heads * head.model.dk)
+            outs = [decs[b].attend(q[:, b].reshape(-1, q.shape[-1])).view(lead, q.shape[2], -1) for b in range(B)]
+            return torch.stack(outs, 1).reshape(xd.shape[0], -1)
+
+        def step(both: torch.Tensor, act: torch.Tensor, m: int) -> torch.Tensor:
+            nxt, xn = self.ensemble_step(both, act, view, m)
+            if nxt is both:
+                nxt = both.clone()
+            xd = self.g_input(xn[:, :m].reshape(E * m, -1)).to(dtype)
+            resid, _ = head.head(attend(xd, E), xd, zb=rows_zb(m))
+            nxt[:, :m].add_(resid.view(E, m, -1))
+            return nxt
+
+        def first(obs0: torch.Tensor, act0: torch.Tensor, lay, with_prior: bool) -> torch.Tensor:
+            x0 = self.first_inputs(obs0, act0)  # (pop, in): cell-major candidates
+            nxt = self.first_ensemble_step(obs0, x0, lay, with_prior, view)
+            m = lay.rows
+            xd = self.g_input(x0).to(dtype)
+            fan = lambda t: t[None, :, None].expand(E, lay.pop, per, t.shape[-1]).reshape(E * m, -1)  # noqa: E731
+            resid, _ = head.head(fan(attend(xd, 1)), fan(xd), zb=rows_zb(m))
+            nxt[:, :m].add_(resid.view(E, m, -1))
+            return nxt
 
         return JointStep(step, first if pc.first_step_once else None)
 

@@ -8,6 +8,9 @@ in what they learn after each episode.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -18,8 +21,24 @@ from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
+from casrl.planning.cem import CEM
 from casrl.planning.mpc import LEARNED_ONLY, NO_STATE_CONSTRAINTS, Constraints, MPCPlanner
 from casrl.planning.rollout import JointStep, ParticleLayout, StepFn
+
+
+@dataclass
+class LockstepCell:
+    """One evaluation episode's own state in lockstep evaluation.
+
+    ``context`` holds the method's per-episode context attributes (the recorded transitions
+    and what is cached from them), swapped in while the cell is worked on; ``generator``
+    draws this cell's latents and CEM noise, so a cell's numbers do not depend on which
+    cells run beside it or in what order.
+    """
+
+    generator: torch.Generator
+    cem: CEM
+    context: dict[str, Any] = field(default_factory=dict)
 
 
 class ModelBasedMethod(ContextRecorder, Method):
@@ -29,10 +48,18 @@ class ModelBasedMethod(ContextRecorder, Method):
                        "pretrain_episodes_done", "h_trained")
     #: True when every learned particle carries its own latent draw (CASRL's z): its rows never dedupe
     learned_latent: ClassVar[bool] = False
+    lockstep = True
 
     @classmethod
     def validate_config(cls, cfg: Config) -> None:
         super().validate_config(cfg)
+        pc = cfg.planner
+        if cfg.eval.lockstep and (pc.propagation == "ts_1" or "sampled" in (pc.learned_propagation, pc.prior_propagation)):
+            raise ValueError(
+                "eval.lockstep needs rollouts whose only random draws are the latents and the CEM's, made per cell: "
+                "set planner.learned_propagation and planner.prior_propagation to member_mean or ensemble_mean and "
+                "planner.propagation to ts_inf, or leave eval.lockstep off"
+            )
         if cfg.planner.particles % cfg.ensemble.members:
             raise ValueError(
                 f"planner.particles ({cfg.planner.particles}) must be a multiple of ensemble.members ({cfg.ensemble.members})"
@@ -191,12 +218,15 @@ class ModelBasedMethod(ContextRecorder, Method):
         """The first horizon step: the networks run once per candidate and member, then rows fan out."""
         E, pop = layout.members, x0.shape[0]
         rows = layout.rows + (layout.prior_rows if with_prior else 0)
-        if not self.h_trained:
-            return obs0.expand(E, rows, -1).clone()
         pers = [layout.learned_per] + ([layout.prior_per] if with_prior else [])
 
         def fan(x: torch.Tensor) -> torch.Tensor:  # (E, pop, .) -> every block's rows
             return torch.cat([x.repeat_interleave(k, 1) for k in pers], 1) if len(pers) > 1 else x.repeat_interleave(pers[0], 1)
+
+        if obs0.dim() == 2:  # lockstep: each candidate's own start state
+            obs0 = fan(obs0.expand(E, pop, -1))
+        if not self.h_trained:
+            return obs0.expand(E, rows, -1).clone()
 
         learned_rows = layout.rows if with_prior else None
         if view is not None and view.deltas_only:
@@ -230,6 +260,57 @@ class ModelBasedMethod(ContextRecorder, Method):
             return self.random_action()
         constraints = NO_STATE_CONSTRAINTS if done < pre.random_episodes + pre.mpc_episodes else LEARNED_ONLY
         return self.plan(obs, self.h_step(), with_prior=False, constraints=constraints)
+
+    # ---- lockstep evaluation -------------------------------------------------------------
+    #: the planner's prior rollout in the adaptive and evaluation phases
+    def plans_with_prior(self) -> bool:
+        return False
+
+    def lockstep_cells(self, seeds: list[int]) -> list[LockstepCell]:
+        cells = []
+        saved = self._context_attrs()
+        for seed in seeds:
+            gen = torch.Generator(device=self.device).manual_seed(seed)
+            cem = CEM(self.cfg.cem, self.planner.low, self.planner.high, self.cfg.planner.horizon, gen)
+            self.reset_context()
+            cells.append(LockstepCell(gen, cem, self._context_attrs()))
+        for k, v in saved.items():
+            setattr(self, k, v)
+        return cells
+
+    def _context_attrs(self) -> dict[str, Any]:
+        return {k: v for k, v in vars(self).items() if k.startswith("_ctx_")}
+
+    @contextlib.contextmanager
+    def as_cell(self, cell: LockstepCell) -> Iterator[None]:
+        """The method's per-episode context is ``cell``'s inside the block (what the block records stays the cell's)."""
+        saved = self._context_attrs()
+        for k, v in cell.context.items():
+            setattr(self, k, v)
+        try:
+            yield
+        finally:
+            cell.context = self._context_attrs()
+            for k, v in saved.items():
+                setattr(self, k, v)
+
+    def observe_cell(self, cell: LockstepCell, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
+                     unsafe: bool) -> None:
+        with self.as_cell(cell):
+            self.observe(obs, action, next_obs, unsafe)
+
+    def lockstep_step(self, cells: list[LockstepCell]) -> StepFn:
+        """The step that rolls every cell's rows at once; h alone needs nothing per cell."""
+        return self.h_step()
+
+    def act_many(self, cells: list[LockstepCell], obs: np.ndarray, phase: str) -> np.ndarray:
+        if phase == "pretrain":
+            raise ValueError("lockstep is for evaluation episodes")
+        with torch.no_grad():
+            step = self.lockstep_step(cells)
+        actions = self.planner.plan_many(torch.as_tensor(np.asarray(obs)), step, self.plans_with_prior(),
+                                         [c.cem for c in cells])
+        return actions.cpu().numpy().astype(np.float32)
 
     def plan(
         self, obs: np.ndarray, step: StepFn, with_prior: bool, constraints: Constraints | None = None

@@ -24,7 +24,7 @@ that is never stopped computes the very same numbers with or without it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import Literal
 
@@ -180,38 +180,59 @@ class CEM:
         ``should_stop`` is polled before each iteration; when it fires,
         :class:`PlanningStopped` is raised and the warm start is left as it was.
         """
+        search = self.search()
+        check_stop(should_stop)
+        samples = next(search)
+        for i in range(self.cfg.iterations):
+            values = score(samples)
+            if i + 1 < self.cfg.iterations:
+                check_stop(should_stop)  # before the next iteration's draws, as the loop it replaced polled
+            try:
+                samples = search.send(values)
+            except StopIteration as done:
+                return done.value
+        raise AssertionError("a search runs cfg.iterations iterations")
+
+    def search(self) -> Generator[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The optimisation as ask and tell: yields each iteration's candidates, is sent their
+        scores, and returns the chosen sequence (``StopIteration.value``).
+
+        Why a generator: lockstep evaluation drives one search per evaluation cell and
+        scores every cell's candidates in one batched rollout (``MPCPlanner.plan_many``);
+        :meth:`optimize` drives a single search with the same calls in the same order, so
+        both compute the same numbers from the same random stream.  The warm start is
+        updated only when the search returns: an abandoned search (a stop) leaves it as it was.
+        """
         if self.cfg.kind == "icem":
-            return self._optimize_icem(score, should_stop)
-        return self._optimize_cem(score, should_stop)
+            return self._search_icem()
+        return self._search_cem()
 
     def _search(self) -> _Search:
         mean = self._initial_mean()
         return _Search(mean, self.init_var.expand_as(mean).clone(), mean)
 
-    def _optimize_cem(self, score: Callable[[torch.Tensor], torch.Tensor], should_stop: StopCheck | None) -> torch.Tensor:
+    def _search_cem(self) -> Generator[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         s = self._search()
         a = cfg.truncation
         for _ in range(cfg.iterations):
-            check_stop(should_stop)
             if cfg.clip_variance_to_bounds:
                 room = torch.minimum(s.mean - self.low, self.high - s.mean).clamp_min(0.0)
                 s.var = torch.minimum(s.var, (room / a) ** 2)
             noise = torch.empty((cfg.population, *s.mean.shape), device=s.mean.device)
             torch.nn.init.trunc_normal_(noise, 0.0, 1.0, -a, a, generator=self.generator)
             samples = s.mean + s.var.sqrt() * noise
-            s.refit(samples, score(samples), cfg.elites, cfg.smoothing)
+            s.refit(samples, (yield samples), cfg.elites, cfg.smoothing)
         self._warm = s.chosen(cfg.execute)
         return self._warm
 
-    def _optimize_icem(self, score: Callable[[torch.Tensor], torch.Tensor], should_stop: StopCheck | None) -> torch.Tensor:
+    def _search_icem(self) -> Generator[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.cfg
         s = self._search()
         carried: torch.Tensor | None = None
         pops = cfg.populations()
         n_keep = int(round(cfg.keep_elites * cfg.elites))
         for i, pop in enumerate(pops):
-            check_stop(should_stop)
             extra = []
             if i == 0 and self._shifted is not None and cfg.warm_start:
                 extra.append(self._shifted)
@@ -225,7 +246,7 @@ class CEM:
             fresh = max(cfg.elites, pop - fixed.shape[0])
             noise = colored_noise(fresh, self.horizon, s.mean.shape[-1], cfg.noise_beta, self.generator, s.mean.device)
             samples = torch.cat([s.mean + s.var.sqrt() * noise, fixed]).clamp(self.low, self.high)
-            s.refit(samples, score(samples), cfg.elites, cfg.smoothing)
+            s.refit(samples, (yield samples), cfg.elites, cfg.smoothing)
             carried = s.elites
         n_shift = int(round(cfg.shift_elites * cfg.elites))
         if n_shift:

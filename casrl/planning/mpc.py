@@ -313,6 +313,53 @@ class MPCPlanner:
             seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints), should_stop)
         return seq[0].clamp(self.low, self.high)
 
+    @torch.no_grad()
+    def plan_many(
+        self,
+        obs: torch.Tensor,
+        step: StepFn,
+        with_prior: bool,
+        cems: list[CEM],
+        constraints: Constraints | None = None,
+        should_stop: StopCheck | None = None,
+    ) -> torch.Tensor:
+        """First actions ``(B, A)`` for ``B`` independent problems (lockstep evaluation), planned together.
+
+        Each problem has its own state ``obs[b]`` and its own search ``cems[b]`` (warm start and
+        random stream); every CEM iteration scores all problems' candidates in one rollout,
+        cell-major along the population axis, so ``step`` sees ``B`` equal blocks of rows and
+        each problem's candidates start from its own state.  A problem's numbers depend on the
+        others only through float reduction order (the batched matmuls' shapes).
+        """
+        obs = obs.to(self.device, torch.float32)
+        own = getattr(step, "handles_dtype", False)
+        if should_stop is None:
+            should_stop = _STOP_CHECK.get()
+        if should_stop is not None:
+            step = _checked_step(step, should_stop)
+        searches = [c.search() for c in cems]
+        iterations = cems[0].cfg.iterations
+        with contextlib.nullcontext() if own else self.autocast():
+            check_stop(should_stop)
+            samples = [next(s) for s in searches]
+            for i in range(iterations):
+                sizes = [x.shape[0] for x in samples]
+                if len(set(sizes)) != 1:
+                    raise AssertionError(f"lockstep searches drew different populations: {sizes}")
+                starts = obs.repeat_interleave(sizes[0], 0)
+                values = self.score(starts, step, torch.cat(samples), with_prior, constraints).split(sizes)
+                if i + 1 < iterations:
+                    check_stop(should_stop)
+                chosen, samples = [], []
+                for search, v in zip(searches, values):
+                    try:
+                        samples.append(search.send(v))
+                    except StopIteration as done:
+                        chosen.append(done.value)
+                if chosen:
+                    break
+        return torch.stack([seq[0] for seq in chosen]).clamp(self.low, self.high)
+
     def state_dict(self) -> dict:
         return {"cem": self.cem.state_dict()}
 

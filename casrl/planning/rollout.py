@@ -162,6 +162,17 @@ class ParticleLayout:
         return x if rep == 1 else x.repeat_interleave(rep, dim=1)
 
 
+def start_rows(obs0: torch.Tensor, layout: ParticleLayout, pers: list[int]) -> torch.Tensor:
+    """The rollout's ``(E, R, D)`` start states: one state for every row (``obs0`` is ``(D,)``), or, in
+    lockstep evaluation, each candidate's own (``(pop, D)``), fanned out block by block (``pers``:
+    distinct rows per member of the learned block, then of the prior block)."""
+    if obs0.dim() == 1:
+        rows = sum(layout.pop * k for k in pers)
+        return obs0.expand(layout.members, rows, -1).contiguous()
+    blocks = [layout.broadcast_candidates(obs0, k) for k in pers]
+    return blocks[0].contiguous() if len(blocks) == 1 else torch.cat(blocks, 1)
+
+
 def sample_trajectories(
     obs0: torch.Tensor,
     actions: torch.Tensor,
@@ -173,6 +184,9 @@ def sample_trajectories(
     generator: torch.Generator | None = None,
 ) -> Rollout:
     """Roll every candidate's particles ``H`` steps through ``step``.
+
+    ``obs0`` is the current state ``(D,)``, or one per candidate ``(pop, D)`` (lockstep
+    evaluation: several independent problems' candidates in one rollout).
 
     ``shuffle_each_step`` re-assigns particles to ensemble members at every step (PETS'
     TS-1); without it each particle keeps its member for the whole horizon (TS-inf), which
@@ -186,7 +200,7 @@ def sample_trajectories(
     per = layout.learned_per
     horizon = actions.shape[1]
     E, M = layout.members, layout.rows
-    state = obs0.to(actions.dtype).expand(E, M, -1).contiguous()
+    state = start_rows(obs0.to(actions.dtype), layout, [per])
     acts = _row_actions(actions, E, per)  # (H, E, M, A): laid out once per rollout
     if isinstance(step, TrajectoryStep):
         if with_prior or shuffle_each_step:
@@ -281,7 +295,7 @@ def _sample_joint(
     acts = _row_actions(actions, E, lp)
     if with_prior:
         acts = torch.cat([acts, _row_actions(actions, E, pp)], 2)
-    state = obs0.to(actions.dtype).expand(E, R, -1).contiguous()
+    state = start_rows(obs0.to(actions.dtype), layout, [lp, pp] if with_prior else [lp])
 
     # every step's input and output state, scored after the loop (see _rewards); without
     # shuffling a step's input is the previous step's output, so one stack holds both

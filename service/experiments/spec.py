@@ -190,6 +190,8 @@ class EvalGrid(EvalConfig):
         data = self.model_dump(by_alias=False, exclude_none=True)
         out = {f"eval.{k}": data[k] for k in ("mode", "grid_size", "episodes_per_cell")}
         out.update({f"eval.{k}": data[k] for k in ("grid_axes", "sample_episodes") if k in data})
+        if data.get("lockstep"):  # off stays out of the overrides, so earlier specs keep their run keys
+            out["eval.lockstep"] = True
         return out
 
 
