@@ -29,6 +29,10 @@ TINY = {
     "pretrain.constrained_mpc_episodes": 0,
     "adapt_episodes": 2,
     "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 2},
+    # the study planner's structure (iCEM, member-mean rollouts, common random numbers) at a small size
+    "cem.population": 24, "cem.elites": 4,
+    "ensemble.hidden": [32, 32], "ensemble.epochs": 5, "ensemble.max_grad_steps": 100,
+    "anp.hidden": [32, 32], "anp.updates_per_episode": 5, "anp.pretrain_updates": 5, "anp.min_total_updates": 0,
 }
 
 
