@@ -123,7 +123,7 @@ def test_a_truncated_newest_checkpoint_is_set_aside_and_the_run_resumes_bit_iden
     assert summary["resumed_from"] == 4
     assert_same_numbers(sink.records, full_run[0][4:])  # every number as in the uninterrupted run
     assert (store.dir / "ckpt-000005.pt.corrupt").read_bytes() == torn
-    assert store.latest()[0] == 9 and len(full_run[0]) == 9  # the run finished 9 of 9 episodes
+    assert store.latest()[0] == len(full_run[0]) == 9 and summary["episodes"] == 9  # it finished 9 of 9 episodes
 
 
 def test_flipped_bytes_are_caught_by_the_checksum(full_run: Any, tmp_path: Path) -> None:

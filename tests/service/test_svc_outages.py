@@ -225,7 +225,8 @@ def test_chaos_short_loses_and_duplicates_nothing(mount_ok: None) -> None:
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for stage in ("postgres", "artifact_full", "artifact_readonly", "redis", "sqlite_full"):
         assert result[stage]["job_status"] == "finished", (stage, result[stage])
-        assert result[stage].get("running_at_fault", True), (stage, "the fault missed the job", result[stage])
+        if stage != "sqlite_full":  # that stage's job is queued at the fault by design (a worker's claim is the test)
+            assert result[stage]["running_at_fault"], (stage, "the fault missed the job", result[stage])
         assert result[stage]["lost_count"] == 0, (stage, result[stage])
     assert result["total"]["episodes_lost"] == result["total"]["episodes_duplicated"] == 0, result
     assert result["total"]["jobs_failed"] == 0 and result["total"]["500s"] == 0, result
