@@ -1,12 +1,14 @@
 """Two probe experiments (one variant each) compared by seed, with the service's own statistics.
 
-    python bench/probe_compare.py BASE VARIANT [--method casrl] [--database-url URL] [--alpha 0.1] [--max-violation 0.02]
+    python bench/probe_compare.py BASE VARIANT [--method casrl] [--base-method pets] [--database-url URL]
+                                  [--alpha 0.1] [--max-violation 0.02]
 
 ``BASE`` and ``VARIANT`` are experiment ids in one store (``DATABASE_URL``, or the local
 ``casrl-data`` one).  For ``--method`` in each, the per-seed statistics come from
 ``service.results.summary.seed_stats`` (the definitions ``/summary`` serves: normalized
 returns over the feasible episodes of each seed, read against that experiment's own
 oracle jobs), and each is compared by the paired t-test over the seeds both finished.
+``--base-method`` reads another method in BASE (CASRL against PETS at the same seeds, say).
 The last line is JSON, with the decision rule of docs/probes.md applied: adopt when the
 paired normalized evaluation return is higher at p < alpha over >= 3 seeds and the
 variant's evaluation violation rate is <= max-violation.
@@ -42,14 +44,16 @@ def main() -> None:
     ap.add_argument("base")
     ap.add_argument("variant")
     ap.add_argument("--method", default="casrl")
+    ap.add_argument("--base-method", help="the method read in BASE (default: --method)")
     ap.add_argument("--database-url")
     ap.add_argument("--alpha", type=float, default=0.1)
     ap.add_argument("--max-violation", type=float, default=0.02)
     args = ap.parse_args()
     url = args.database_url or Settings().resolved_database_url
     db = Database.from_url(url)
-    a, b = per_seed(db, args.variant, args.method), per_seed(db, args.base, args.method)
-    out: dict[str, Any] = {"base": args.base, "variant": args.variant, "method": args.method}
+    base_method = args.base_method or args.method
+    a, b = per_seed(db, args.variant, args.method), per_seed(db, args.base, base_method)
+    out: dict[str, Any] = {"base": args.base, "variant": args.variant, "method": args.method, "base_method": base_method}
     for name in STATS:
         test = paired(a[name], b[name]).as_dict()
         out[name] = {"variant_by_seed": a[name], "base_by_seed": b[name], **test}
