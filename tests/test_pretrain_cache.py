@@ -29,6 +29,9 @@ def test_a_variant_started_from_another_variants_pretraining_computes_the_same_n
     reused, second = _run("casrl-no-prior", cache)
     assert second["pretrain_cache_hit"] and second["pretrain_cache_key"] == first["pretrain_cache_key"]
     assert_same_numbers(reused, fresh)  # every metric of every phase, g_0's training after the cache included
+    # a setting that acts only after pre-training (h refitted in the adaptive phase) shares the entry
+    _, refit = _run("casrl", cache, **{"ensemble.refit_in_adapt": True})
+    assert refit["pretrain_cache_hit"] and refit["pretrain_cache_key"] == first["pretrain_cache_key"]
     pre = [r for r in reused if r["phase"] == "pretrain"]
     assert pre and all(r["metrics"][m] == 0.0 for r in pre for m in TIMING_METRICS)  # no compute was spent on them
     # PETS pre-trains the same way where the planner's rows are the same (sampled propagation)

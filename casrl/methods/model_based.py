@@ -93,13 +93,13 @@ class ModelBasedMethod(ContextRecorder, Method):
         """Everything that decides h's pre-training: its settings, the planner's (less what a rollout
         without a prior block never reads) and the planner's row layout, which sets the batch shapes
         and so the float reduction order of its MPC episodes."""
-        from casrl.pretrain_cache import PLANNER_FIELDS_UNUSED_IN_PRETRAINING
+        from casrl.pretrain_cache import ENSEMBLE_FIELDS_UNUSED_IN_PRETRAINING, PLANNER_FIELDS_UNUSED_IN_PRETRAINING
 
         cfg = self.cfg
         return {
             "env_config": cfg.env.model_dump(mode="json"),
             "pretrain": cfg.pretrain.model_dump(mode="json"),
-            "ensemble": cfg.ensemble.model_dump(mode="json"),
+            "ensemble": cfg.ensemble.model_dump(mode="json", exclude=set(ENSEMBLE_FIELDS_UNUSED_IN_PRETRAINING)),
             "cem": cfg.cem.model_dump(mode="json"),
             "planner": cfg.planner.model_dump(mode="json", exclude=set(PLANNER_FIELDS_UNUSED_IN_PRETRAINING)),
             "learned_per": self.planner.layout.learned_per,
