@@ -69,6 +69,7 @@ def _nothing_stored(database_url: str) -> None:
         ({"overrides": {"env.kwargs": {"render_mode": "a\u0000b"}}}, "overrides"),
         ({"overrides": {"env.kwargs": {"a\u0000": 1}}}, "overrides"),  # a NUL in a mapping key
         ({"methods": [{"name": "casrl", "overrides": {"env.kwargs": {"render_mode": "a\u0000b"}}}]}, "methods.0.overrides"),
+        ({"grid": {"lockstep": True}}, "grid"),  # the smoke planner samples per-row noise: no lockstep
     ],
 )
 def test_bad_input_is_a_422_naming_the_field(client: tuple[TestClient, str], change: dict, field: str) -> None:
@@ -105,6 +106,11 @@ def test_good_input_next_to_the_bad_is_still_accepted(client: tuple[TestClient, 
     }
     r = http.post("/experiments", json=ok, headers=AUTH)
     assert r.status_code == 201, r.text[:500]
+    # lockstep evaluation where the rollouts allow it (the study planner), and the job's config says so
+    r = http.post("/experiments", json={**SPEC, "preset": "study", "grid": {"size": 2, "lockstep": True}}, headers=AUTH)
+    assert r.status_code == 201, r.text[:500]
+    jobs = http.get(f"/experiments/{r.json()['id']}/jobs").json()["items"]
+    assert jobs and all(j["run_spec"]["overrides"]["eval.lockstep"] is True for j in jobs), jobs[:1]
 
 
 def test_a_lone_surrogate_in_the_name_is_refused() -> None:
