@@ -31,7 +31,6 @@ import os
 import pwd
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -43,16 +42,12 @@ from typing import Any
 
 import httpx
 
+from service.cli.stack import free_port  # the stack's own: one rule for a free port
+
 ROOT = Path(__file__).resolve().parents[1]
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 #: a tiny real run: 1 random pretrain episode, then adapt and one eval cell, 25 steps each
 OVERRIDES = {"env.episode_steps": 25, "pretrain.random_episodes": 1, "pretrain.mpc_episodes": 0, "eval.grid_size": 1}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.2) -> Any:
@@ -312,11 +307,11 @@ class Poller:
 
 
 def planned_episodes(episodes: int) -> int:
+    """Episodes a chaos job plans, counted by the workers' own schedule reader."""
     from casrl import RunSpec
-    from casrl.run import build_schedule, resolve_config
+    from workers.plan import planned_episodes as planned
 
-    spec = RunSpec(env="cartpole", method="casrl", episodes=episodes, overrides=OVERRIDES)
-    return len(build_schedule(resolve_config(spec), "cartpole", 0, True))
+    return len(planned(RunSpec(env="cartpole", method="casrl", episodes=episodes, overrides=OVERRIDES)))
 
 
 def run_stage(stack: Stack, database_url: str, name: str, start: Callable[[], None], end: Callable[[], None],
