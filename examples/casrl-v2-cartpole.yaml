@@ -1,0 +1,23 @@
+# CASRL v2 on the cart-pole: the study preset plus what the probes adopted (docs/probes.md), against
+# PETS and the oracle at the same seeds. The issue's target study; its raw export belongs under docs/data/casrl-v2/.
+#   casrl up --workers 2 --submit examples/casrl-v2-cartpole.yaml      (or: casrl submit ... --wait)
+# Adopted so far: anp.replay_pretrain (batch 3: +0.445 normalized evaluation return, p = 0.010, n = 5).
+# Budget: 40 adaptive episodes, the least the issue accepts; the paper trains 100. Each job
+# pre-trains once per seed (the pre-training cache). Evaluation is the study's 3 x 3 x 3 grid,
+# played in lockstep (docs/lockstep.md). Measured costs on a 2-core AVX2 host at the study preset:
+# about 110 s per adaptive CASRL episode and 40-50 s per evaluation episode, so about 1.6 core-hours
+# per CASRL job and 0.5 per PETS job: about 11 core-hours for the 10 learning jobs.
+name: casrl-v2-cartpole
+env: cartpole
+methods:
+  - name: casrl
+    overrides: {anp.replay_pretrain: true}   # adopted in batch 3 of the probes
+  - name: pets
+  - name: oracle
+seeds: 5
+preset: study
+overrides:
+  adapt_episodes: 40
+grid: {size: {l: 3, p_m: 3, c_m: 3}, episodes_per_cell: 1, lockstep: true}
+resources: {device: cpu, threads: 1}
+priority: normal
