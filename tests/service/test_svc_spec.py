@@ -123,3 +123,11 @@ def test_example_yaml_parses() -> None:
     s = load_spec_file(path)
     assert s.job_count == 4
     s.check_configs()
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "examples").rglob("*.yaml")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_example_spec_validates_and_resolves(path: Path) -> None:
+    """A newcomer submits these as they are: each must pass validation and resolve every job's config."""
+    spec = ExperimentSpec.model_validate(yaml.safe_load(path.read_text()))
+    spec.check_configs()
+    assert spec.expand()
