@@ -9,6 +9,7 @@ per row are refused at configuration time.
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -18,7 +19,7 @@ from casrl.planning.cem import CEM, CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
 from casrl.planning.rollout import JointStep
 from casrl.registry import make_env, make_task, method_class
-from casrl.run import build_schedule, resolve_config, run_episode, run_lockstep
+from casrl.run import _seed, build_schedule, resolve_config, run_episode, run_lockstep
 from casrl.sinks import ListSink
 from resume_helpers import assert_same_numbers
 
@@ -62,15 +63,30 @@ def _envs(cfg, n):
     return [make_env("cartpole", cfg.env.episode_steps) for _ in range(n)]
 
 
+def _first_actions(method, plans, cfg):
+    """Each cell's first planned action, the cells planned together."""
+    envs = _envs(cfg, len(plans))
+    obs = np.stack([e.reset(seed=p.env_seed, options={"params": p.params})[0] for e, p in zip(envs, plans)])
+    cells = method.lockstep_cells([_seed(3, 3, p.index) for p in plans])
+    return method.act_many(cells, obs, "eval")
+
+
 def test_a_cell_alone_gives_the_numbers_it_gives_in_the_batch(adapted):
     method, plans, cfg = adapted
+    batched = _first_actions(method, plans, cfg)
+    alone = np.concatenate([_first_actions(method, [p], cfg) for p in plans])
+    # one control step: only float order can differ (the batched matmuls have more rows)
+    np.testing.assert_allclose(alone, batched, rtol=1e-5, atol=1e-6)
     together = run_lockstep(_envs(cfg, len(plans)), method, plans, 3, None)
     assert len({round(r["metrics"]["return"], 9) for r in together}) == len(plans)  # the cells differ
-    for j in (0, len(plans) - 1):
-        alone = run_lockstep(_envs(cfg, 1), method, [plans[j]], 3, None)[0]
-        for key in ("return", "violation_rate", "mse_safe"):
-            a, b = alone["metrics"][key], together[j]["metrics"][key]
-            assert (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9), (j, key, a, b)
+    # whole episodes: a closed loop turns a last-bit difference into a different trajectory, so they are
+    # compared where the kernels give bit-equal actions (every host tried so far; docs/lockstep.md)
+    if np.array_equal(alone, batched):
+        for j in (0, len(plans) - 1):
+            one = run_lockstep(_envs(cfg, 1), method, [plans[j]], 3, None)[0]
+            for key in ("return", "violation_rate", "mse_safe"):
+                a, b = one["metrics"][key], together[j]["metrics"][key]
+                assert (math.isnan(a) and math.isnan(b)) or a == b, (j, key, a, b)
     # and in another order: the cell's stream is its own, not a share of one stream
     reordered = run_lockstep(_envs(cfg, len(plans)), method, plans[::-1], 3, None)[::-1]
     for a, b in zip(reordered, together):
