@@ -259,6 +259,19 @@ def table(result: dict[str, Any], ext: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def code_commit() -> str:
+    """The commit of the checkout whose ``casrl`` ran (which code a profile measured, without a machine's path)."""
+    import subprocess
+
+    root = Path(casrl.__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", default="cartpole")
@@ -286,7 +299,7 @@ def main() -> None:
             ext = extrapolate(res, cfg)
             print(table(res, ext), flush=True)
             results.append({**res, "extrapolated": ext})
-    print(json.dumps({"benchmark": "job_profile", "casrl": str(Path(casrl.__file__).parent), "torch": torch.__version__,
+    print(json.dumps({"benchmark": "job_profile", "commit": code_commit(), "torch": torch.__version__,
                       "cpu_flags": cpu_flags(), "threads": args.threads, "preset": args.preset, "env": args.env,
                       "seed": args.seed, "overrides": overrides, "extrapolated_to": STUDY, "shortened": not args.full,
                       "results": results}))
