@@ -243,7 +243,10 @@ def run(
     device = select_device(run_spec.device)
     cls = method_class(run_spec.method)
     task = make_task(run_spec.env, cfg.env.episode_steps)
-    env = make_env(run_spec.env, cfg.env.episode_steps, **cfg.env.kwargs)
+    def new_env() -> Any:
+        return make_env(run_spec.env, cfg.env.episode_steps, **cfg.env.kwargs)
+
+    env = new_env()
     method: Method = cls(cfg, task, device, run_spec.seed)
     schedule = build_schedule(cfg, run_spec.env, run_spec.seed, cls.pretrains)
     fingerprint = json.dumps(
@@ -300,35 +303,29 @@ def run(
                 # the evaluation phase ends the schedule: its remaining episodes, together
                 group = schedule[k:]
                 assert all(p.phase == "eval" for p in group), "evaluation is the last phase"
-                envs = [make_env(run_spec.env, cfg.env.episode_steps, **cfg.env.kwargs) for _ in group]
+                envs = [new_env() for _ in group]
                 try:
                     records = run_lockstep(envs, method, group, run_spec.seed, should_stop)
                 finally:
                     for e in envs:
                         e.close()
-                method.end_phase("eval")
-                sink.write(records)
-                k += len(group)
-                save(k)
-                for i, record in enumerate(records):
-                    summary["eval"].append(record["metrics"])
-                    if on_episode is not None:
-                        on_episode(record, k - len(group) + i + 1, len(schedule))
-                continue
-            record = run_episode(env, method, plan, should_stop)
-            last_of_phase = k + 1 == len(schedule) or schedule[k + 1].phase != plan.phase
+            else:
+                group, records = [plan], [run_episode(env, method, plan, should_stop)]
+            end = k + len(group)
+            last_of_phase = end == len(schedule) or schedule[end].phase != plan.phase
             if plan.phase == "pretrain":
-                pretrain_records.append(record)
+                pretrain_records += records
                 if last_of_phase and cache is not None and not cache["hit"] and len(pretrain_records) == n_pre:
                     pretrain_cache.put(cache["key"], encode_entry(method.pretrain_state(), pretrain_records))
             if last_of_phase:
                 method.end_phase(plan.phase)
-            sink.write([record])  # before the checkpoint: a crash in between replays, never loses
-            save(k + 1)
-            summary[plan.phase].append(record["metrics"])
-            if on_episode is not None:
-                on_episode(record, k + 1, len(schedule))
-            k += 1
+            sink.write(records)  # before the checkpoint: a crash in between replays, never loses
+            save(end)
+            for i, record in enumerate(records):
+                summary[plan.phase].append(record["metrics"])
+                if on_episode is not None:
+                    on_episode(record, k + i + 1, len(schedule))
+            k = end
     finally:
         env.close()
 

@@ -19,7 +19,7 @@ from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import masked_mse
 from casrl.methods.model_based import LockstepCell, ModelBasedMethod
-from casrl.models.anp import ANP, ANPContext
+from casrl.models.anp import ANP, ANPContext, PlanningDecoder
 from casrl.planning.rollout import JointStep, StepFn
 
 
@@ -146,6 +146,32 @@ class CASRL(ModelBasedMethod):
         x, y = recent
         return self.g.encode(x[None].to(self.device), y[None].to(self.device))
 
+    def latents(self, ctx: ANPContext, generator: torch.Generator, out_scale: torch.Tensor | None
+                ) -> tuple[PlanningDecoder, torch.Tensor]:
+        """g's decoder for one control step's context, and one latent per particle drawn from ``generator``.
+
+        The latents are ``(E, 1 or max pop, per, .)``: one z per particle (shared by every
+        candidate with common random numbers), or on the decoder's fast path the decoder's first
+        layer on z plus its bias (:meth:`PlanningDecoder.z_bias`), computed once per particle and
+        fanned out per population by :meth:`latent_rows`.
+        """
+        layout = self.planner.layout
+        E, per = layout.members, layout.learned_per
+        crn = self.cfg.planner.common_random_numbers
+        pop = max(self.cfg.cem.populations())
+        z = self.g.sample_z(ctx, E * per if crn else E * pop * per, generator=generator)[0]  # one z per particle
+        z = z.view(E, 1 if crn else pop, per, -1)
+        z_flat = z.reshape(-1, z.shape[-1])
+        decode = self.g.planning_decoder(ctx, z_flat, self.planner.compute_dtype, out_scale=out_scale)
+        return decode, (z if decode.generic else decode.z_bias(z_flat).view(*z.shape[:3], -1))
+
+    def latent_rows(self, src: torch.Tensor, pop: int) -> torch.Tensor:
+        """:meth:`latents`' ``(E, [cells,] 1 or max pop, per, .)`` as one row per learned row of ``pop``
+        candidates (per cell): member-major, then cell, candidate and particle, in the compute dtype."""
+        lead = src.shape[:-3]
+        z = src.expand(*lead, pop, *src.shape[-2:]) if self.cfg.planner.common_random_numbers else src[..., :pop, :, :]
+        return z.reshape(-1, src.shape[-1]).to(self.planner.compute_dtype)
+
     def learned_step(self, ctx: ANPContext) -> StepFn:
         """h + g: one h pass over learned and prior rows together, one g decode over learned rows.
 
@@ -157,32 +183,20 @@ class CASRL(ModelBasedMethod):
         layout = self.planner.layout
         E, per = layout.members, layout.learned_per
         pc = self.cfg.planner
-        pops = self.cfg.cem.populations()
-        crn = pc.common_random_numbers
-        n_z = E * per if crn else E * max(pops) * per
-        z_all = self.g.sample_z(ctx, n_z, generator=self.dev_gen)[0]  # one z per particle
-        z_all = z_all.view(E, 1 if crn else max(pops), per, -1)
         noise = self.cfg.anp.sample_noise and pc.learned_propagation == "sampled"
         std = self.h.out_norm.std
         view = self.planning_view()
-        z_flat = z_all.reshape(-1, z_all.shape[-1])
         # without noise only g's mean residual is used: the decoder returns it in raw units (no sigma head)
-        decode = self.g.planning_decoder(ctx, z_flat, self.planner.compute_dtype, out_scale=None if noise else std)
-        # the decoder's first layer on z is one row per particle: computed once, fanned out per population
-        zb_all = None if decode.generic else decode.z_bias(z_flat).view(*z_all.shape[:3], -1)
+        decode, src = self.latents(ctx, self.dev_gen, out_scale=None if noise else std)
         z_rows: dict[int, torch.Tensor] = {}
 
         def rows_z(m: int) -> torch.Tensor:
-            """z (or, on the fast path, its decoder bias) for ``E * m`` learned rows (member-major, then candidate, then particle)."""
             if m not in z_rows:
-                pop = m // per
-                src = z_all if zb_all is None else zb_all
-                z = src.expand(E, pop, per, -1) if crn else src[:, :pop]
-                z_rows[m] = z.reshape(E * m, -1).to(self.planner.compute_dtype)
+                z_rows[m] = self.latent_rows(src, m // per)
             return z_rows[m]
 
         def decode_rows(x: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-            return decode(x, rows_z(m)) if zb_all is None else decode(x, zb=rows_z(m))
+            return decode(x, rows_z(m)) if decode.generic else decode(x, zb=rows_z(m))
 
         def add_residual(nxt: torch.Tensor, resid: torch.Tensor, sigma: torch.Tensor | None, m: int) -> torch.Tensor:
             resid = resid.view(E, m, -1)
@@ -233,22 +247,16 @@ class CASRL(ModelBasedMethod):
         layout = self.planner.layout
         E, per, B = layout.members, layout.learned_per, len(cells)
         pc = self.cfg.planner
-        pops = self.cfg.cem.populations()
-        crn = pc.common_random_numbers
-        n_z = E * per if crn else E * max(pops) * per
         dtype = self.planner.compute_dtype
-        std = self.h.out_norm.std
         decs, zbs = [], []
         for cell in cells:
             with self.as_cell(cell):
                 ctx = self.context()
-            z = self.g.sample_z(ctx, n_z, generator=cell.generator)[0].view(E, 1 if crn else max(pops), per, -1)
-            z_flat = z.reshape(-1, z.shape[-1])
-            dec = self.g.planning_decoder(ctx, z_flat, dtype, out_scale=std)
+            dec, zb = self.latents(ctx, cell.generator, out_scale=self.h.out_norm.std)
             if dec.generic:
                 raise AssertionError("a lockstep cell's context is one unmasked set")
             decs.append(dec)
-            zbs.append(dec.z_bias(z_flat).view(*z.shape[:3], -1))
+            zbs.append(zb)
         if len({d.ctx.empty for d in decs}) != 1:
             raise AssertionError("lockstep cells have contexts of different lengths")
         zb_all = torch.stack(zbs, 1)  # (E, B, 1 or max pop, per, hidden)
@@ -257,11 +265,8 @@ class CASRL(ModelBasedMethod):
         z_rows: dict[int, torch.Tensor] = {}
 
         def rows_zb(m: int) -> torch.Tensor:
-            """The decoder's z bias for ``E * m`` learned rows: member, then cell, candidate, particle."""
             if m not in z_rows:
-                pop = m // (B * per)
-                z = zb_all.expand(E, B, pop, per, -1) if crn else zb_all[:, :, :pop]
-                z_rows[m] = z.reshape(E * m, -1).to(dtype)
+                z_rows[m] = self.latent_rows(zb_all, m // (B * per))
             return z_rows[m]
 
         def attend(xd: torch.Tensor, lead: int) -> torch.Tensor:

@@ -23,7 +23,7 @@ from casrl.methods.base import ContextRecorder, Method, masked_mse
 from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
 from casrl.planning.cem import CEM
 from casrl.planning.mpc import LEARNED_ONLY, NO_STATE_CONSTRAINTS, Constraints, MPCPlanner
-from casrl.planning.rollout import JointStep, ParticleLayout, StepFn
+from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, start_rows
 
 
 @dataclass
@@ -223,8 +223,8 @@ class ModelBasedMethod(ContextRecorder, Method):
         def fan(x: torch.Tensor) -> torch.Tensor:  # (E, pop, .) -> every block's rows
             return torch.cat([x.repeat_interleave(k, 1) for k in pers], 1) if len(pers) > 1 else x.repeat_interleave(pers[0], 1)
 
-        if obs0.dim() == 2:  # lockstep: each candidate's own start state
-            obs0 = fan(obs0.expand(E, pop, -1))
+        if obs0.dim() == 2:  # lockstep: each candidate's own start state, laid out as the rollout's rows
+            obs0 = start_rows(obs0, layout, pers)
         if not self.h_trained:
             return obs0.expand(E, rows, -1).clone()
 
@@ -268,14 +268,12 @@ class ModelBasedMethod(ContextRecorder, Method):
 
     def lockstep_cells(self, seeds: list[int]) -> list[LockstepCell]:
         cells = []
-        saved = self._context_attrs()
         for seed in seeds:
             gen = torch.Generator(device=self.device).manual_seed(seed)
-            cem = CEM(self.cfg.cem, self.planner.low, self.planner.high, self.cfg.planner.horizon, gen)
-            self.reset_context()
-            cells.append(LockstepCell(gen, cem, self._context_attrs()))
-        for k, v in saved.items():
-            setattr(self, k, v)
+            cell = LockstepCell(gen, CEM(self.cfg.cem, self.planner.low, self.planner.high, self.cfg.planner.horizon, gen))
+            with self.as_cell(cell):
+                self.reset_context()  # the cell's own, fresh context
+            cells.append(cell)
         return cells
 
     def _context_attrs(self) -> dict[str, Any]:

@@ -144,6 +144,35 @@ class _Search:
         return self.best_seq if execute == "best" else self.elites.mean(0)
 
 
+def drive(
+    searches: list[Generator[torch.Tensor, torch.Tensor, torch.Tensor]],
+    score: Callable[[list[torch.Tensor]], list[torch.Tensor]],
+    iterations: int,
+    should_stop: StopCheck | None = None,
+) -> list[torch.Tensor]:
+    """Runs ``searches`` (:meth:`CEM.search`) in step: each iteration, ``score`` gets every search's
+    candidates and returns their values in the same order; returns each search's chosen sequence.
+
+    ``should_stop`` is polled before each iteration's draws.  One search is
+    :meth:`CEM.optimize`; several are lockstep evaluation (``MPCPlanner.plan_many``).
+    """
+    check_stop(should_stop)
+    samples = [next(s) for s in searches]
+    for i in range(iterations):
+        values = score(samples)
+        if i + 1 < iterations:
+            check_stop(should_stop)  # before the next iteration's draws
+        chosen, samples = [], []
+        for search, v in zip(searches, values):
+            try:
+                samples.append(search.send(v))
+            except StopIteration as done:
+                chosen.append(done.value)
+        if chosen:
+            return chosen
+    raise AssertionError("a search runs cfg.iterations iterations")
+
+
 class CEM:
     """Both optimisers behind one interface (``optimize``, ``reset``, ``state_dict``)."""
 
@@ -180,18 +209,7 @@ class CEM:
         ``should_stop`` is polled before each iteration; when it fires,
         :class:`PlanningStopped` is raised and the warm start is left as it was.
         """
-        search = self.search()
-        check_stop(should_stop)
-        samples = next(search)
-        for i in range(self.cfg.iterations):
-            values = score(samples)
-            if i + 1 < self.cfg.iterations:
-                check_stop(should_stop)  # before the next iteration's draws, as the loop it replaced polled
-            try:
-                samples = search.send(values)
-            except StopIteration as done:
-                return done.value
-        raise AssertionError("a search runs cfg.iterations iterations")
+        return drive([self.search()], lambda samples: [score(samples[0])], self.cfg.iterations, should_stop)[0]
 
     def search(self) -> Generator[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The optimisation as ask and tell: yields each iteration's candidates, is sent their

@@ -27,7 +27,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from casrl.envs.task import TaskSpec
-from casrl.planning.cem import CEM, CEMConfig, StopCheck, check_stop
+from casrl.planning.cem import CEM, CEMConfig, StopCheck, check_stop, drive
 from casrl.planning.objective import augmented_return, cvar, default_lambda
 from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, TrajectoryStep, sample_trajectories
 
@@ -303,15 +303,23 @@ class MPCPlanner:
         is raised when it fires.
         """
         obs = obs.to(self.device, torch.float32)
+        step, should_stop, precision = self._prepare(step, should_stop)
+        with precision:
+            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints), should_stop)
+        return seq[0].clamp(self.low, self.high)
+
+    def _prepare(
+        self, step: StepFn, should_stop: StopCheck | None
+    ) -> tuple[StepFn, StopCheck | None, contextlib.AbstractContextManager]:
+        """What every plan does first: the stop check (the call's, else the enclosing block's), the step
+        polling it before each horizon step, and the precision the networks run in."""
         # steps that cast their weights once themselves skip autocast (a cast per op per call)
         own = getattr(step, "handles_dtype", False)
         if should_stop is None:
             should_stop = _STOP_CHECK.get()
         if should_stop is not None:
             step = _checked_step(step, should_stop)
-        with contextlib.nullcontext() if own else self.autocast():
-            seq = self.cem.optimize(lambda s: self.score(obs, step, s, with_prior, constraints), should_stop)
-        return seq[0].clamp(self.low, self.high)
+        return step, should_stop, contextlib.nullcontext() if own else self.autocast()
 
     @torch.no_grad()
     def plan_many(
@@ -332,32 +340,17 @@ class MPCPlanner:
         others only through float reduction order (the batched matmuls' shapes).
         """
         obs = obs.to(self.device, torch.float32)
-        own = getattr(step, "handles_dtype", False)
-        if should_stop is None:
-            should_stop = _STOP_CHECK.get()
-        if should_stop is not None:
-            step = _checked_step(step, should_stop)
-        searches = [c.search() for c in cems]
-        iterations = cems[0].cfg.iterations
-        with contextlib.nullcontext() if own else self.autocast():
-            check_stop(should_stop)
-            samples = [next(s) for s in searches]
-            for i in range(iterations):
-                sizes = [x.shape[0] for x in samples]
-                if len(set(sizes)) != 1:
-                    raise AssertionError(f"lockstep searches drew different populations: {sizes}")
-                starts = obs.repeat_interleave(sizes[0], 0)
-                values = self.score(starts, step, torch.cat(samples), with_prior, constraints).split(sizes)
-                if i + 1 < iterations:
-                    check_stop(should_stop)
-                chosen, samples = [], []
-                for search, v in zip(searches, values):
-                    try:
-                        samples.append(search.send(v))
-                    except StopIteration as done:
-                        chosen.append(done.value)
-                if chosen:
-                    break
+        step, should_stop, precision = self._prepare(step, should_stop)
+
+        def score(samples: list[torch.Tensor]) -> list[torch.Tensor]:
+            sizes = [x.shape[0] for x in samples]
+            if len(set(sizes)) != 1:
+                raise AssertionError(f"lockstep searches drew different populations: {sizes}")
+            starts = obs.repeat_interleave(sizes[0], 0)
+            return list(self.score(starts, step, torch.cat(samples), with_prior, constraints).split(sizes))
+
+        with precision:
+            chosen = drive([c.search() for c in cems], score, cems[0].cfg.iterations, should_stop)
         return torch.stack([seq[0] for seq in chosen]).clamp(self.low, self.high)
 
     def state_dict(self) -> dict:
