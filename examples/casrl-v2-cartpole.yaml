@@ -4,9 +4,11 @@
 # Adopted so far: anp.replay_pretrain (batch 3: +0.445 normalized evaluation return, p = 0.010, n = 5).
 # Budget: 40 adaptive episodes, the least the issue accepts; the paper trains 100. Each job
 # pre-trains once per seed (the pre-training cache). Evaluation is the study's 3 x 3 x 3 grid,
-# played in lockstep (docs/lockstep.md). Measured costs on a 2-core AVX2 host at the study preset:
-# about 110 s per adaptive CASRL episode and 40-50 s per evaluation episode, so about 1.6 core-hours
-# per CASRL job and 0.5 per PETS job: about 11 core-hours for the 10 learning jobs.
+# played in lockstep (docs/lockstep.md). Cost, estimated (not measured at this budget) from the compute
+# issue's per-episode figures for the committed study (about 110 s per adaptive CASRL episode and 52 s per
+# evaluation episode, one core of an AMD EPYC host): about 1.7 core-hours per CASRL job; a PETS job took
+# 0.32 core-hours at 20 adaptive episodes and takes more at 40 (its refit grows with the data). So roughly
+# 10 core-hours for the 10 learning jobs.
 name: casrl-v2-cartpole
 env: cartpole
 methods:
