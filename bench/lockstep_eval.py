@@ -19,7 +19,10 @@ attention's max-shift path on most steps (``docs/data/profile/``), which an untr
 one does not.  Without it, h and g keep their initial weights, marked trained.
 
     python bench/lockstep_eval.py [--method casrl] [--checkpoint PATH] [--cells 1 3 9 27] [--context 100 200]
-                                  [--steps 4] [--rounds 2] [--threads 1] [--set key=value ...]
+                                  [--steps 4] [--rounds 2] [--threads 1] [--set key=value ...] [--profile]
+
+``--profile`` then profiles two lockstep control steps at the last ``--cells`` and ``--context``
+(torch's profiler, operators by their own CPU time): where a lockstep step's time goes.
 
 It prints the CPU flags, the configuration, a table and one JSON line.
 """
@@ -107,6 +110,23 @@ def time_lockstep(m: Any, states: list, steps: int) -> float:
     return 1000.0 * (time.perf_counter() - t0) / (steps * len(states))
 
 
+def profile_lockstep(m: Any, states: list) -> None:
+    """Operators of two lockstep control steps by their own CPU time (after one warm-up step)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cells = m.lockstep_cells([_seed(0, 3, b) for b in range(len(states))])
+    for cell, (_, trans) in zip(cells, states):
+        for t in trans:
+            m.observe_cell(cell, *t)
+    obs = np.stack([o for o, _ in states])
+    m.act_many(cells, obs, "eval")
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(2):
+            m.act_many(cells, obs, "eval")
+    print(f"profile: {len(states)} cells, 2 lockstep control steps")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--method", default="casrl")
@@ -117,6 +137,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--profile", action="store_true", help="profile two lockstep steps at the last cells and context")
     args = ap.parse_args()
     set_threads(args.threads)
     overrides = {"eval.lockstep": True, **parse_set(args.set)}
@@ -137,6 +158,8 @@ def main() -> None:
             s, k = statistics.median(seq), statistics.median(lock)
             rows.append({"context": context, "cells": cells, "sequential_ms": s, "lockstep_ms": k, "speedup": s / k})
             print(f"{context:>8} {cells:>6} {s:>14.1f} {k:>12.1f} {s / k:>8.2f}x", flush=True)
+    if args.profile:
+        profile_lockstep(m, prefill(cfg, args.cells[-1], args.context[-1]))
     print(json.dumps({"bench": "lockstep_eval", "method": args.method, "checkpoint": str(args.checkpoint or ""),
                       "threads": args.threads, "steps": args.steps, "rounds": args.rounds, "rows": rows}))
 
