@@ -4,7 +4,9 @@
                                   [--alpha 0.1] [--max-violation 0.02]
 
 ``BASE`` and ``VARIANT`` are experiment ids in one store (``DATABASE_URL``, or the local
-``casrl-data`` one).  For ``--method`` in each, the per-seed statistics come from
+``casrl-data`` one).  Either may be several ids joined by commas, batches at disjoint seeds
+read as one pool (each normalised by its own oracle jobs); a seed in two of them is refused,
+since the pairing is by seed.  For ``--method`` in each, the per-seed statistics come from
 ``service.results.summary.seed_stats`` (the definitions ``/summary`` serves: normalized
 returns over the feasible episodes of each seed, read against that experiment's own
 oracle jobs), and each is compared by the paired t-test over the seeds both finished.
@@ -30,13 +32,21 @@ STATS = ("normalized_return", "normalized_final_return", "eval_return", "final_r
          "violation_rate")
 
 
-def per_seed(db: Database, experiment_id: str, method: str) -> dict[str, dict[int, float | None]]:
-    with db.read() as s:
-        stats, _, _ = seed_stats(s, MetricCache(), experiment_id, include="finished")
-    st = next((x for x in stats if x.group.method == method), None)
-    if st is None:
-        raise SystemExit(f"{experiment_id}: no finished {method} jobs")
-    return {name: st.by_seed(name) for name in STATS}
+def per_seed(db: Database, experiment_ids: str, method: str) -> dict[str, dict[int, float | None]]:
+    """Each statistic by seed for ``method``, over one experiment or a comma-joined pool of them."""
+    pooled: dict[str, dict[int, float | None]] = {name: {} for name in STATS}
+    for experiment_id in experiment_ids.split(","):
+        with db.read() as s:
+            stats, _, _ = seed_stats(s, MetricCache(), experiment_id, include="finished")
+        st = next((x for x in stats if x.group.method == method), None)
+        if st is None:
+            raise SystemExit(f"{experiment_id}: no finished {method} jobs")
+        for name in STATS:
+            values = st.by_seed(name)
+            if twice := sorted(set(values) & set(pooled[name])):
+                raise SystemExit(f"{experiment_id}: seeds {twice} are already in the pool; pool batches at disjoint seeds")
+            pooled[name].update(values)
+    return pooled
 
 
 def main() -> None:
