@@ -1,0 +1,64 @@
+"""``bench/probe_compare.py`` on the committed probe exports: one batch, a pool of batches, and a refused pool.
+
+The probes' decisions are read from this script, so it is tested on the real records
+it decided from: batches 1 (seeds 0-2) and 3 (seeds 3-7), default and H1 arms, each
+experiment with its own oracle jobs, imported into a fresh SQLite store.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.core import db as dbmod
+from service.core.db import Database, migrate
+from service.results.transfer import import_export
+from svc_helpers import ROOT
+
+PROBES = ROOT / "docs" / "data" / "probes"
+ARMS = ("b1-default", "b1-replay-pretrain", "b3-default", "b3-replay-pretrain")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, str]]:
+    url = f"sqlite:///{tmp_path_factory.mktemp('probes') / 'casrl.db'}"
+    migrate(dbmod.get_engine(url))
+    db = Database.from_url(url)
+    return url, {arm: import_export(db, PROBES / arm).experiment_id for arm in ARMS}
+
+
+def compare(url: str, base: str, variant: str) -> tuple[int, dict]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "probe_compare.py"), base, variant, "--database-url", url],
+                         capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr.strip().splitlines()[-1]
+    return out.returncode, (json.loads(last) if out.returncode == 0 else {"error": last})
+
+
+def test_a_pool_of_batches_is_the_union_of_their_seeds(store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc1, b1 = compare(url, ids["b1-default"], ids["b1-replay-pretrain"])
+    rc3, b3 = compare(url, ids["b3-default"], ids["b3-replay-pretrain"])
+    rcp, pool = compare(url, f"{ids['b1-default']},{ids['b3-default']}",
+                        f"{ids['b1-replay-pretrain']},{ids['b3-replay-pretrain']}")
+    assert rc1 == rc3 == rcp == 0, (b1, b3, pool)
+    # the committed decisions: batch 1 not adopted (p = 0.135 at n = 3), batch 3 adopted (p = 0.010 at n = 5)
+    assert b1["normalized_return"]["n"] == 3 and not b1["decision"]["adopt_as_candidate"]
+    assert b3["normalized_return"]["n"] == 5 and b3["decision"]["adopt_as_candidate"]
+    assert abs(b3["normalized_return"]["p"] - 0.010) < 0.0015, b3["normalized_return"]
+    n = pool["normalized_return"]
+    assert n["n"] == 8
+    assert {int(k): v for k, v in n["variant_by_seed"].items()} == {
+        int(k): v for part in (b1, b3) for k, v in part["normalized_return"]["variant_by_seed"].items()}
+    assert sorted(int(k) for k in n["base_by_seed"]) == list(range(8))
+
+
+def test_a_pool_holding_one_seed_twice_is_refused(store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc, out = compare(url, f"{ids['b3-default']},{ids['b3-replay-pretrain']}", ids["b1-default"])
+    assert rc != 0 and "already in the pool" in out["error"], out
