@@ -13,7 +13,13 @@ What a researcher debugging a safe-RL planner needs to see, from one run directo
 2. **Model error by region.** One-step MSE of h alone and of h + g (causal context)
    on that episode's transitions, split into upright / swinging / hanging.
 
-    python bench/constraint_audit.py DIR [--candidates 200] [--params l=0.3,p_m=0.8,c_m=0.4]
+    python bench/constraint_audit.py DIR [--candidates 200] [--params l=0.3,p_m=0.8,c_m=0.4] [--drive oracle]
+
+``--drive oracle`` steps the episode with the oracle's actions (the run's own planner on
+the true dynamics, seeded by ``--seed``) and draws the candidates around the oracle's
+plan: two runs audited this way meet the same states and judge the same candidates, so
+their constraints are compared on equal terms (the run's model only watches: it records
+each transition as its context and plans nothing).
 
 The last line is JSON.  Numbers depend on the checkpoint; the command is the tool.
 """
@@ -32,6 +38,7 @@ from casrl import RunSpec
 from casrl.buffer import Episode
 from casrl.checkpoint import DirectoryCheckpointStore, load_latest
 from casrl.envs.cartpole_swingup import rk4_step
+from casrl.methods.oracle import Oracle
 from casrl.planning.rollout import sample_trajectories
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
@@ -68,6 +75,8 @@ def main() -> None:
     ap.add_argument("--params", default="l=0.3,p_m=0.8,c_m=0.4")
     ap.add_argument("--every", type=int, default=10, help="audit every k-th state of the episode")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--drive", choices=("self", "oracle"), default="self",
+                    help="whose actions step the episode and centre the candidates: the run's planner or the oracle's")
     args = ap.parse_args()
     torch.set_num_threads(1)
     spec, cfg, task, m, done = load(args.run_dir)
@@ -77,15 +86,21 @@ def main() -> None:
     env = make_env(spec.env, cfg.env.episode_steps)
     obs, _ = env.reset(seed=args.seed, options={"params": params})
     m.begin_episode("eval")
+    driver = None
+    if args.drive == "oracle":
+        driver = Oracle(cfg, task, torch.device("cpu"), args.seed)
+        driver.reveal(params)
+        driver.begin_episode("eval")
     rng = np.random.default_rng(args.seed)
     pc, H = cfg.planner, cfg.planner.horizon
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
-    o_l, a_l, n_l = [], [], []
+    o_l, a_l, n_l, rewards = [], [], [], []
     for t in range(env.episode_steps):
-        action = m.act(obs, "eval")
+        planner = m.planner if driver is None else driver.planner
+        action = m.act(obs, "eval") if driver is None else driver.act(obs, "eval")
         if t % args.every == 0:
             region = next((k for k, v in task.regions(torch.as_tensor(obs)).items() if bool(v)), "other")
-            plan = m.planner.cem.warm.numpy()  # the sequence just chosen
+            plan = planner.cem.warm.numpy()  # the sequence just chosen
             seqs = np.clip(plan[None] + rng.normal(0, 0.5, (args.candidates, H, 1)), -1, 1).astype(np.float32)
             truth = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
             with torch.no_grad():
@@ -100,7 +115,8 @@ def main() -> None:
                 c["truly_unsafe"] += int(truth.sum())
                 c["false_alarms"] += int((flagged & ~truth).sum())
                 c["detections"] += int((flagged & truth).sum())
-        nxt, _, term, trunc, _ = env.step(action)
+        nxt, reward, term, trunc, _ = env.step(action)
+        rewards.append(float(reward))
         m.observe(obs, action, nxt, False)
         o_l.append(obs), a_l.append(action), n_l.append(nxt)
         obs = nxt
@@ -114,14 +130,16 @@ def main() -> None:
             sub = Episode(ep.obs, ep.act, ep.next_obs, ~mask)  # "unsafe" slot = outside the region
             errors[region] = {"n": int(mask.sum()), "h": m.h_prediction_errors(sub)[0], "h+g": m.prediction_errors(sub)[0]}
     audit = {k: dict(v) for k, v in counts.items()}
-    print(f"run {args.run_dir} (episodes done: {done}), params {params}, delta {pc.delta}")
+    print(f"run {args.run_dir} (episodes done: {done}), params {params}, delta {pc.delta}, driven by {args.drive}, "
+          f"return {sum(rewards):.1f}")
     for k, v in sorted(audit.items()):
         fa = v["false_alarms"] / max(1, v["truly_safe"])
         det = v["detections"] / max(1, v["truly_unsafe"])
         print(f"  {k:22s} truly safe {v['truly_safe']:5d} flagged {fa:6.1%} | truly unsafe {v['truly_unsafe']:5d} flagged {det:6.1%}")
     for region, e in errors.items():
         print(f"  one-step MSE {region:9s} (n={e['n']:3d}): h {e['h']:.5f}  h+g {e['h+g']:.5f}")
-    print(json.dumps({"benchmark": "constraint_audit", "audit": audit, "model_error": errors}))
+    print(json.dumps({"benchmark": "constraint_audit", "drive": args.drive, "params": params, "seed": args.seed,
+                      "return": sum(rewards), "audit": audit, "model_error": errors}))
 
 
 if __name__ == "__main__":
