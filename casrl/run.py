@@ -181,6 +181,7 @@ def _episode_record(env: Any, method: Method, plan: EpisodePlan, trace: _Trace, 
     )
     steps = len(episode)
     mse_safe, mse_unsafe = method.prediction_errors(episode)  # before learning from it
+    parts = method.component_errors(episode)
     train_info = method.end_episode(episode, plan.phase)
     violations = int(episode.unsafe.sum())
     info = trace.info
@@ -193,6 +194,7 @@ def _episode_record(env: Any, method: Method, plan: EpisodePlan, trace: _Trace, 
         "planning_ms": 1000.0 * trace.plan_s / steps,
         "wall_s": wall_s,
         "steps": float(steps),
+        **parts,
         **{k: float(v) for k, v in train_info.items()},
         # the task's own outcome counts (feeding: food delivered and spilled), from the last step's info
         **{k: float(info[k]) for k in getattr(getattr(env, "unwrapped", env), "episode_info_metrics", ())},

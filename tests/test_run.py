@@ -56,6 +56,20 @@ def test_smoke_run_emits_every_metric_in_every_phase(full_run):
     assert summary["eval"]["episodes"] == 4
 
 
+def test_casrl_reports_its_prior_alone_beside_h_plus_g_once_g_is_trained(full_run):
+    """Every adaptive and evaluation episode says what g bought: h alone on the same transitions."""
+    records, _, _ = full_run
+    for r in records:
+        m = r["metrics"]
+        if r["phase"] == "pretrain":  # g is trained at the end of pre-training: h + g is h until then
+            assert "prior_mse_safe" not in m, r
+        else:
+            assert math.isfinite(m["prior_mse_safe"]) and m["prior_mse_safe"] >= 0.0, r
+            assert "prior_mse_unsafe" in m
+    later = [r["metrics"] for r in records if r["phase"] != "pretrain"]
+    assert any(m["prior_mse_safe"] != m["mse_safe"] for m in later)  # g's residual moves the predictions
+
+
 def test_same_seed_same_numbers(full_run):
     sink = ListSink()
     run(_spec(), sink, MemoryCheckpointStore())

@@ -100,6 +100,15 @@ class Method(ABC):
         NaN where the episode has no transitions of that kind or the method has no model.
         """
 
+    def component_errors(self, episode: Episode) -> dict[str, float]:
+        """One-step errors of a model's parts on the same transitions, before learning from it, by metric name.
+
+        Empty for a method of one model.  A method that adds a learned correction to a prior
+        (CASRL: h + g) reports the prior alone here, so every episode says what the
+        correction bought: ``prior_mse_safe - mse_safe``.
+        """
+        return {}
+
     # ---- checkpoints ----------------------------------------------------------------
     #: attributes a checkpoint holds, by name; each class lists only its own (the MRO adds them up)
     checkpointed: ClassVar[tuple[str, ...]] = ("generator", "np_rng")
