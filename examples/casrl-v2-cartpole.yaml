@@ -2,6 +2,8 @@
 # PETS and the oracle at the same seeds. The issue's target study; its raw export belongs under docs/data/casrl-v2/.
 #   casrl up --workers 2 --submit examples/casrl-v2-cartpole.yaml      (or: casrl submit ... --wait)
 # Adopted so far: anp.replay_pretrain (batch 3: +0.445 normalized evaluation return, p = 0.010, n = 5).
+# Not adopted: the prior constraint off (batch 5: p = 0.163; batch 6 at fresh seeds: p = 0.86). The study's rule
+# (docs/probes.md, "The casrl-v2 study") was written before its CASRL jobs ran; its PETS and oracle jobs went first.
 # Budget: 40 adaptive episodes, the least the issue accepts; the paper trains 100. Each job
 # pre-trains once per seed (the pre-training cache). Evaluation is the study's 3 x 3 x 3 grid,
 # played in lockstep (docs/lockstep.md). Cost, estimated (not measured at this budget) from the compute
