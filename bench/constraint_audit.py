@@ -95,8 +95,8 @@ def main() -> None:
     pc, H = cfg.planner, cfg.planner.horizon
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     o_l, a_l, n_l, rewards = [], [], [], []
+    planner = m.planner if driver is None else driver.planner  # whose plan centres the candidates
     for t in range(env.episode_steps):
-        planner = m.planner if driver is None else driver.planner
         action = m.act(obs, "eval") if driver is None else driver.act(obs, "eval")
         if t % args.every == 0:
             region = next((k for k, v in task.regions(torch.as_tensor(obs)).items() if bool(v)), "other")

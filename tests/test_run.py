@@ -12,6 +12,10 @@ from casrl.checkpoint import DirectoryCheckpointStore, MemoryCheckpointStore
 from casrl.sinks import METRIC_NAMES, ListSink
 from resume_helpers import assert_same_numbers
 
+# the metrics run after every episode outside the planner: a grad-tracking pass there (a lost @torch.no_grad)
+# warns when its loss is read as a float, and that is an error here
+pytestmark = pytest.mark.filterwarnings("error:Converting a tensor with requires_grad")
+
 TINY = {
     "env.episode_steps": 12,
     "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 2},

@@ -350,7 +350,6 @@ class CASRL(ModelBasedMethod):
                 for e in eps:
                     self.replay.add(e)
 
-    @torch.no_grad()
     def component_errors(self, episode: Episode) -> dict[str, float]:
         """h alone on the transitions ``prediction_errors`` scores h + g on, once g is trained (before, they are equal)."""
         if not self.g_ready:
@@ -358,6 +357,7 @@ class CASRL(ModelBasedMethod):
         safe, unsafe = self.h_prediction_errors(episode)
         return {"prior_mse_safe": safe, "prior_mse_unsafe": unsafe}
 
+    @torch.no_grad()
     def prediction_errors(self, episode: Episode) -> tuple[float, float]:
         """h + g with a causal context: predicting transition t sees transitions [t-n, t) only."""
         if not self.g_ready:
