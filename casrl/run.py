@@ -147,6 +147,8 @@ def run_lockstep(
     """
     start = time.perf_counter()
     cells = method.lockstep_cells([_seed(seed, 3, p.index) for p in plans])
+    for cell, p in zip(cells, plans):
+        method.reveal_cell(cell, p.params)
     obs = [env.reset(seed=p.env_seed, options={"params": p.params})[0] for env, p in zip(envs, plans)]
     traces = [_Trace() for _ in plans]
     active = list(range(len(plans)))
@@ -296,7 +298,7 @@ def run(
                 if on_episode is not None:
                     on_episode(r, i + 1, len(schedule))
     pretrain_records: list[dict[str, Any]] = []
-    lockstep = cfg.eval.lockstep and cls.lockstep
+    lockstep = cls.plays_lockstep(cfg)
     try:
         k = done
         while k < len(schedule):

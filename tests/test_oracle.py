@@ -88,3 +88,86 @@ def test_the_oracle_runs_on_the_cart_pole_only_and_reads_the_env_settings():
     cfg = resolve_config(RunSpec(env="cartpole", method="oracle", preset="smoke", overrides={"env.kwargs": {"force_mag": 15.0}}))
     m = method_class("oracle")(cfg, make_task("cartpole"), torch.device("cpu"), 0)
     assert m.dynamics.force_mag == 15.0 and m.dynamics.substeps == 10
+
+
+# ---- lockstep evaluation on the true dynamics (method.lockstep) -----------------------------------
+
+LOCKSTEP = {**TINY, "env.episode_steps": 25, "eval.grid_size": {"l": 2, "p_m": 2, "c_m": 1},
+            "eval.lockstep": True, "method.lockstep": True}
+
+
+def test_per_row_parameters_give_each_row_its_own_episode():
+    """``for_cells``: rows in cell-major blocks per member, each integrated with its cell's parameters,
+    bit for bit what that cell's rows give on their own; the torch path agrees to rounding."""
+    cells = [{"l": 0.2, "p_m": 1.0, "c_m": 0.2}, {"l": 1.0, "p_m": 0.2, "c_m": 1.0}, {"l": 0.6, "p_m": 0.6, "c_m": 0.6}]
+    states, _ = _random_rows(2 * 3 * 4, 5)  # 2 members x 3 cells x 4 rows
+    s0 = torch.as_tensor(states).reshape(2, 12, 4)
+    acts = torch.as_tensor(np.random.default_rng(6).uniform(-1.0, 1.0, size=(6, 2, 12, 1)))
+    dyn = CartPoleDynamics(backend="cpu")
+    together = dyn.for_cells(cells)(s0, acts)
+    for b, params in enumerate(cells):
+        dyn.set_params(params)
+        rows = slice(4 * b, 4 * b + 4)
+        alone = dyn.trajectory(s0[:, rows].contiguous(), acts[:, :, rows].contiguous())
+        assert torch.equal(alone, together[:, :, rows]), b
+    on_torch = CartPoleDynamics(backend="torch").for_cells(cells)(s0, acts)
+    np.testing.assert_allclose(on_torch.numpy(), together.numpy(), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="equal cell blocks"):
+        dyn.for_cells(cells)(s0[:, :11], acts[:, :, :11])
+
+
+def _oracle_plans(overrides, seed=4):
+    spec = RunSpec(env="cartpole", method="oracle", seed=seed, preset="study", overrides=overrides)
+    cfg = resolve_config(spec)
+    plans = [p for p in build_schedule(cfg, "cartpole", seed, False) if p.phase == "eval"]
+    return spec, cfg, plans
+
+
+def test_an_oracle_cell_alone_gives_bit_for_bit_what_it_gives_in_the_batch():
+    """No matmul decides the true dynamics' rows, so, unlike a learned model's lockstep (float order),
+    a cell's episode is the same bits whatever cells run beside it and in whatever order."""
+    from casrl.run import run_lockstep
+
+    _, cfg, plans = _oracle_plans(LOCKSTEP)
+    method = method_class("oracle")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), 4)
+    envs = lambda n: [CartPoleSwingUpEnv(episode_steps=cfg.env.episode_steps) for _ in range(n)]  # noqa: E731
+    together = run_lockstep(envs(len(plans)), method, plans, 4, None)
+    alone = [run_lockstep(envs(1), method, [p], 4, None)[0] for p in plans]
+    reordered = run_lockstep(envs(len(plans)), method, plans[::-1], 4, None)[::-1]
+    key = lambda r: (r["cell"], r["metrics"]["return"], r["metrics"]["violation_rate"])  # noqa: E731
+    assert [key(r) for r in alone] == [key(r) for r in together] == [key(r) for r in reordered]
+    assert len({r["metrics"]["return"] for r in together}) == len(plans)  # the cells' episodes differ
+
+
+def test_the_oracle_evaluates_in_lockstep_only_when_asked():
+    """``eval.lockstep`` alone keeps the oracle's evaluation sequential (what its run key has always meant);
+    ``method.lockstep`` plays it in lockstep, and the adaptive phase is the same either way."""
+    plain, lock_only, both = ListSink(), ListSink(), ListSink()
+    base = {k: v for k, v in LOCKSTEP.items() if k not in ("eval.lockstep", "method.lockstep")}
+    for sink, extra in ((plain, {}), (lock_only, {"eval.lockstep": True}), (both, LOCKSTEP)):
+        run(RunSpec(env="cartpole", method="oracle", seed=4, preset="study", overrides={**base, **extra}),
+            sink, MemoryCheckpointStore())
+    ret = lambda s, phase: [r["metrics"]["return"] for r in s.records if r["phase"] == phase]  # noqa: E731
+    assert ret(lock_only, "adapt") == ret(plain, "adapt") == ret(both, "adapt")
+    assert ret(lock_only, "eval") == ret(plain, "eval")
+    assert ret(both, "eval") != ret(plain, "eval")  # each cell's own stream, not the method's
+    # stopped inside the lockstep group, then resumed: the group is played again, the same bits
+    from casrl.run import RunStopped
+
+    sink, store, polls = ListSink(), MemoryCheckpointStore(), {"n": 0}
+    n_adapt = len(ret(both, "adapt"))
+
+    def should_stop() -> bool:
+        polls["n"] += len(sink.records) >= n_adapt
+        return polls["n"] > 10  # a few control steps into the group (polled once per step, and throttled inside)
+
+    spec = RunSpec(env="cartpole", method="oracle", seed=4, preset="study", overrides={**base, **LOCKSTEP})
+    with pytest.raises(RunStopped):
+        run(spec, sink, store, should_stop=should_stop)
+    assert len(sink.records) == n_adapt
+    run(spec, sink, store)
+    assert ret(sink, "eval") == ret(both, "eval")
+    assert [r["cell"] for r in both.records if r["phase"] == "eval"] == [r["cell"] for r in plain.records if r["phase"] == "eval"]
+    with pytest.raises(ValueError, match="true_reward"):
+        resolve_config(RunSpec(env="cartpole", method="oracle", preset="smoke",
+                               overrides={**LOCKSTEP, "method.true_reward": True}))

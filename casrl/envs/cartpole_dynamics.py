@@ -21,7 +21,8 @@ Both agree with the environment's own integrator to float64 rounding (tests).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,14 +35,16 @@ __all__ = ["CartPoleDynamics", "rk4_rows_torch", "rk4_trajectory_cpu"]
 def rk4_rows_torch(
     state: torch.Tensor,
     u: torch.Tensor,
-    params: Mapping[str, float],
+    params: Mapping[str, float | torch.Tensor],
     dt: float = CONTROL_DT,
     substeps: int = 10,
     b: float = FRICTION,
     g: float = GRAVITY,
 ) -> torch.Tensor:
-    """One control step for every row of ``state`` ``(N, 4)`` under forces ``u`` ``(N,)`` (N)."""
-    l, p_m, c_m = float(params["l"]), float(params["p_m"]), float(params["c_m"])
+    """One control step for every row of ``state`` ``(N, 4)`` under forces ``u`` ``(N,)`` (N).
+
+    ``params``' values are floats, or ``(N,)`` tensors of each row's own (lockstep cells)."""
+    l, p_m, c_m = (params[k] if torch.is_tensor(params[k]) else float(params[k]) for k in ("l", "p_m", "c_m"))
     x, xd, th, thd = state.unbind(-1)
     out = rk4_substeps(x, xd, th, thd, u, l, p_m, c_m, dt / substeps, int(substeps), b, g, torch.sin, torch.cos)
     return torch.stack(out, -1)
@@ -57,10 +60,11 @@ def _kernel():  # noqa: ANN202 - a numba dispatcher
         from numba import njit
 
         @njit(cache=True)
-        def rk4_trajectory(state0, u, l, p_m, c_m, dt, substeps, b, g, out):  # noqa: ANN001, ANN202
+        def rk4_trajectory(state0, u, ls, p_ms, c_ms, dt, substeps, b, g, out):  # noqa: ANN001, ANN202
             h = dt / substeps
-            m_tot = c_m + p_m
             for i in range(state0.shape[0]):
+                l, p_m = ls[i], p_ms[i]  # row i's episode (one episode, or a lockstep cell's)
+                m_tot = c_ms[i] + p_m
                 x, xd, th, thd = state0[i, 0], state0[i, 1], state0[i, 2], state0[i, 3]
                 for t in range(u.shape[0]):
                     ui = u[t, i]
@@ -97,19 +101,25 @@ def _kernel():  # noqa: ANN202 - a numba dispatcher
 def rk4_trajectory_cpu(
     state0: np.ndarray,
     u: np.ndarray,
-    params: Mapping[str, float],
+    params: Mapping[str, float | np.ndarray],
     dt: float = CONTROL_DT,
     substeps: int = 10,
     b: float = FRICTION,
     g: float = GRAVITY,
 ) -> np.ndarray:
     """``H`` control steps of every row: ``state0`` ``(N, 4)``, forces ``u`` ``(H, N)`` -> ``(H, N, 4)``
-    (the states after each step), float64, as one compiled loop."""
+    (the states after each step), float64, as one compiled loop.
+
+    Each of ``params``' values is one float for every row, or an ``(N,)`` array of each row's own
+    (lockstep evaluation: every cell's rows plan with that cell's episode); a row's arithmetic is
+    the same either way, so its numbers are too."""
     state0 = np.ascontiguousarray(state0, dtype=np.float64)
     u = np.ascontiguousarray(u, dtype=np.float64)
     out = np.empty((u.shape[0], *state0.shape))
-    _kernel()(state0, u, float(params["l"]), float(params["p_m"]), float(params["c_m"]),
-              float(dt), int(substeps), float(b), float(g), out)
+    n = state0.shape[0]
+    ls, p_ms, c_ms = (np.ascontiguousarray(np.broadcast_to(np.asarray(params[k], dtype=np.float64), (n,)))
+                      for k in ("l", "p_m", "c_m"))
+    _kernel()(state0, u, ls, p_ms, c_ms, float(dt), int(substeps), float(b), float(g), out)
     return out
 
 
@@ -150,17 +160,41 @@ class CartPoleDynamics:
         Integrated in float64 over the whole horizon and returned in ``state0``'s dtype
         (what the planner scores), ``state0`` first.
         """
+        return self._trajectory(state0, actions, self.params)
+
+    def for_cells(self, cells: Sequence[Mapping[str, float]]) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """:meth:`trajectory` for the rows of ``B`` lockstep cells, each on its own episode's parameters.
+
+        The rows are laid out as the planner's lockstep rollout lays them (``MPCPlanner.plan_many``):
+        ``state0`` is ``(E, M, 4)`` and each member's ``M`` rows are ``B`` equal cell-major blocks.
+        """
+        table = {k: np.array([float(c[k]) for c in cells]) for k in ("l", "p_m", "c_m")}
+
+        def trajectory(state0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+            members, rows = state0.shape[0], state0.shape[1]
+            if state0.dim() != 3 or rows % len(cells):
+                raise ValueError(f"lockstep rows {tuple(state0.shape)} are not {len(cells)} equal cell blocks per member")
+            cell = np.tile(np.repeat(np.arange(len(cells)), rows // len(cells)), members)
+            if self._on_cpu(state0):
+                params: Mapping[str, Any] = {k: v[cell] for k, v in table.items()}
+            else:
+                params = {k: torch.as_tensor(v[cell], dtype=torch.float64, device=state0.device) for k, v in table.items()}
+            return self._trajectory(state0, actions, params)
+
+        return trajectory
+
+    def _trajectory(self, state0: torch.Tensor, actions: torch.Tensor, params: Mapping[str, Any]) -> torch.Tensor:
         shape, H = state0.shape, actions.shape[0]
         s0 = state0.reshape(-1, 4)
         u = self.force_mag * actions.reshape(H, -1).clamp(-1.0, 1.0)
         if self._on_cpu(state0):
             out = torch.from_numpy(rk4_trajectory_cpu(
-                s0.detach().double().numpy(), u.detach().double().numpy(), self.params,
+                s0.detach().double().numpy(), u.detach().double().numpy(), params,
                 self.dt, self.substeps, self.friction, self.gravity))
         else:
             s, steps = s0.double(), []
             for t in range(H):
-                s = rk4_rows_torch(s, u[t].double(), self.params, self.dt, self.substeps, self.friction, self.gravity)
+                s = rk4_rows_torch(s, u[t].double(), params, self.dt, self.substeps, self.friction, self.gravity)
                 steps.append(s)
             out = torch.stack(steps)
         return torch.cat([state0.reshape(1, *shape), out.to(state0.dtype).reshape(H, *shape)])

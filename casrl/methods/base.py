@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -17,6 +18,24 @@ import torch
 from casrl.buffer import Episode
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
+from casrl.planning.cem import CEM
+
+
+@dataclass
+class LockstepCell:
+    """One evaluation episode's own state in lockstep evaluation.
+
+    ``context`` holds the method's per-episode context attributes (the recorded transitions
+    and what is cached from them), swapped in while the cell is worked on; ``generator``
+    draws this cell's latents and CEM noise, so a cell's numbers do not depend on which
+    cells run beside it or in what order.  ``params`` is the episode's hidden parameters,
+    kept only by a method that plans with them (:meth:`Method.reveal_cell`).
+    """
+
+    generator: torch.Generator
+    cem: CEM
+    context: dict[str, Any] = field(default_factory=dict)
+    params: dict[str, float] | None = None
 
 
 class Method(ABC):
@@ -70,6 +89,19 @@ class Method(ABC):
     # ---- lockstep evaluation (eval.lockstep) ------------------------------------------
     #: True when the method can evaluate several episodes together (:meth:`lockstep_cells`)
     lockstep: ClassVar[bool] = False
+
+    @classmethod
+    def plays_lockstep(cls, cfg: Config) -> bool:
+        """Whether a run of ``cfg`` evaluates in lockstep: ``eval.lockstep`` and a method that can."""
+        return cfg.eval.lockstep and cls.lockstep
+
+    def new_cell(self, seed: int, low: torch.Tensor, high: torch.Tensor) -> LockstepCell:
+        """A lockstep cell with its own random stream and its own search, both from ``seed``."""
+        gen = torch.Generator(device=self.device).manual_seed(seed)
+        return LockstepCell(gen, CEM(self.cfg.cem, low, high, self.cfg.planner.horizon, gen))
+
+    def reveal_cell(self, cell: Any, params: Mapping[str, float]) -> None:
+        """:meth:`reveal` for one lockstep cell (learning methods ignore it)."""
 
     def lockstep_cells(self, seeds: list[int]) -> list[Any]:
         """One independent evaluation state per episode (context, warm start, random stream from its seed)."""

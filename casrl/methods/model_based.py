@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,26 +18,10 @@ import torch
 from casrl.buffer import Episode, EpisodicReplay
 from casrl.config import Config
 from casrl.envs.task import TaskSpec
-from casrl.methods.base import ContextRecorder, Method, masked_mse
+from casrl.methods.base import ContextRecorder, LockstepCell, Method, masked_mse
 from casrl.models.ensemble import GaussianEnsemble, PlanningEnsemble
-from casrl.planning.cem import CEM
 from casrl.planning.mpc import LEARNED_ONLY, NO_STATE_CONSTRAINTS, Constraints, MPCPlanner
 from casrl.planning.rollout import JointStep, ParticleLayout, StepFn, start_rows
-
-
-@dataclass
-class LockstepCell:
-    """One evaluation episode's own state in lockstep evaluation.
-
-    ``context`` holds the method's per-episode context attributes (the recorded transitions
-    and what is cached from them), swapped in while the cell is worked on; ``generator``
-    draws this cell's latents and CEM noise, so a cell's numbers do not depend on which
-    cells run beside it or in what order.
-    """
-
-    generator: torch.Generator
-    cem: CEM
-    context: dict[str, Any] = field(default_factory=dict)
 
 
 class ModelBasedMethod(ContextRecorder, Method):
@@ -269,8 +252,7 @@ class ModelBasedMethod(ContextRecorder, Method):
     def lockstep_cells(self, seeds: list[int]) -> list[LockstepCell]:
         cells = []
         for seed in seeds:
-            gen = torch.Generator(device=self.device).manual_seed(seed)
-            cell = LockstepCell(gen, CEM(self.cfg.cem, self.planner.low, self.planner.high, self.cfg.planner.horizon, gen))
+            cell = self.new_cell(seed, self.planner.low, self.planner.high)
             with self.as_cell(cell):
                 self.reset_context()  # the cell's own, fresh context
             cells.append(cell)

@@ -14,6 +14,10 @@ deterministic, so every particle of a candidate is the same trajectory: the plan
 runs one row per candidate (``learned_per = 1``) and counts it for all of them, which
 leaves fractions and CVaR exactly those of the duplicated rollout.
 
+With ``eval.lockstep`` and ``method.lockstep`` it plays a job's evaluation cells together
+(docs/lockstep.md), each cell's rows integrated on that cell's parameters; opt-in,
+because an oracle job with ``eval.lockstep`` alone has always evaluated in sequence.
+
 Only the cart-pole has one: a feeding oracle would need a pybullet simulator per
 planner row (docs/results.md, "The ceiling").
 """
@@ -33,7 +37,7 @@ from casrl.config import Config
 from casrl.envs.cartpole_dynamics import CartPoleDynamics
 from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv, CartPoleTask
 from casrl.envs.task import TaskSpec
-from casrl.methods.base import Method
+from casrl.methods.base import LockstepCell, Method
 from casrl.planning.mpc import MPCPlanner
 from casrl.planning.rollout import TrajectoryStep
 
@@ -51,6 +55,11 @@ class OracleSettings(BaseModel):
         False, description="plan with the episode's true pole length in the reward too (every method, the oracle included, "
         "plans with the nominal 0.6 by default); a diagnostic of how much of the ceiling the nominal reward costs"
     )
+    lockstep: bool = Field(
+        False, description="with eval.lockstep, play the evaluation cells together too (each on its own episode's "
+        "dynamics and random stream, one planner call per control step); off by default because an oracle job "
+        "with eval.lockstep has always evaluated in sequence, and its run key must keep meaning those numbers"
+    )
 
 
 class Oracle(Method):
@@ -59,6 +68,19 @@ class Oracle(Method):
     envs: ClassVar[tuple[str, ...]] = ("cartpole",)
     settings_model = OracleSettings
     checkpointed = ("planner", "dev_gen")
+    lockstep = True
+
+    @classmethod
+    def validate_config(cls, cfg: Config) -> None:
+        super().validate_config(cfg)
+        settings = OracleSettings.model_validate(cfg.method)
+        if settings.lockstep and settings.true_reward:
+            raise ValueError("method.lockstep and method.true_reward together: lockstep cells share one planning "
+                             "reward, and true_reward gives each episode its own; set one")
+
+    @classmethod
+    def plays_lockstep(cls, cfg: Config) -> bool:
+        return cfg.eval.lockstep and OracleSettings.model_validate(cfg.method).lockstep
 
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
@@ -81,6 +103,24 @@ class Oracle(Method):
     def act(self, obs: np.ndarray, phase: str) -> np.ndarray:
         action = self.planner.plan(torch.as_tensor(obs), self.step, with_prior=False)
         return action.cpu().numpy().astype(np.float32)
+
+    # ---- lockstep evaluation (method.lockstep) -------------------------------------------
+    def lockstep_cells(self, seeds: list[int]) -> list[LockstepCell]:
+        return [self.new_cell(seed, self.planner.low, self.planner.high) for seed in seeds]
+
+    def reveal_cell(self, cell: LockstepCell, params: Mapping[str, float]) -> None:
+        cell.params = {k: float(params[k]) for k in ("l", "p_m", "c_m")}
+
+    def act_many(self, cells: list[LockstepCell], obs: np.ndarray, phase: str) -> np.ndarray:
+        if any(c.params is None for c in cells):
+            raise AssertionError("a lockstep cell's episode was not revealed")
+        step = TrajectoryStep(self.dynamics.for_cells([c.params for c in cells]))
+        actions = self.planner.plan_many(torch.as_tensor(np.asarray(obs)), step, False, [c.cem for c in cells])
+        return actions.cpu().numpy().astype(np.float32)
+
+    def observe_cell(self, cell: LockstepCell, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray,
+                     unsafe: bool) -> None:
+        pass  # the true dynamics need no context
 
     def end_episode(self, episode: Episode, phase: str) -> dict[str, float]:
         return {}
