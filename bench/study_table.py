@@ -1,0 +1,174 @@
+"""A study's comparison table, rebuilt from its committed export in one command.
+
+    python bench/study_table.py docs/data/casrl-v2 [--method casrl] [--base-method pets]
+                                [--windows 1-20 21-40] [--alpha 0.05] [--max-eval-violation 0.02]
+                                [--max-adapt-violation 0.05]
+
+The folder is imported into a throwaway SQLite store (or, given an experiment id and
+``--database-url``, read where it is), and everything is computed with the service's
+own definitions: per seed, the mean over its feasible episodes of return / oracle return
+(``service.results.ceiling``), then seeds as the unit.  It prints, for the finished jobs:
+
+* **primary**: the paired normalized evaluation return, METHOD - BASE, by seed; "beats"
+  only at p < ``--alpha``;
+* **bounds**: METHOD's mean evaluation and adaptive violation rates against the limits;
+* **windows** (reported, no verdict): each method's normalized adaptive return, and for a
+  method that records h alone beside h + g (CASRL's ``prior_mse_safe``), g's gain on the safe
+  transitions, ``prior_mse_safe - mse_safe`` (> 0: g corrects h), over each window of
+  adaptive episodes (1-based, inclusive).
+
+The last line is JSON.  The casrl-v2 study's rule (``docs/probes.md``) is this table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from service.core.db import Database, migrate  # noqa: E402
+from service.core.settings import Settings  # noqa: E402
+from service.results.aggregate import row_means, seed_matrix, spread  # noqa: E402
+from service.results.cache import MetricCache  # noqa: E402
+from service.results.jobs import column_rows, read_columns  # noqa: E402
+from service.results.significance import paired  # noqa: E402
+from service.results.summary import seed_stats  # noqa: E402
+from service.results.transfer import import_export, read_manifest  # noqa: E402
+
+ADAPT_KEYS = [("adapt", "normalized_return"), ("adapt", "mse_safe"), ("adapt", "prior_mse_safe")]
+
+
+def open_study(ref: str, database_url: str | None, scratch: Path) -> tuple[Database, str]:
+    """The store and the experiment id: an export folder goes into a fresh SQLite file under ``scratch``."""
+    path = Path(ref)
+    if path.is_dir():
+        db = Database.from_url(f"sqlite:///{scratch / 'study.db'}")
+        migrate(db.engine)
+        import_export(db, path)
+        return db, str(read_manifest(path)["experiment"]["id"])
+    db = Database.from_url(database_url or Settings().resolved_database_url)
+    return db, ref
+
+
+def windows_of(specs: list[str]) -> list[tuple[int, int]]:
+    """``["1-20", "21-40"]`` -> ``[(0, 20), (20, 40)]``: 1-based inclusive -> 0-based half-open."""
+    out = []
+    for w in specs:
+        a, _, b = w.partition("-")
+        lo, hi = int(a), int(b or a)
+        if not 1 <= lo <= hi:
+            raise SystemExit(f"window {w!r}: want FIRST-LAST with 1 <= FIRST <= LAST")
+        out.append((lo - 1, hi))
+    return out
+
+
+def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows: list[tuple[int, int]]) -> dict[str, Any]:
+    """Per method and window, each finished seed's normalized adaptive return and g's gain."""
+    with db.read() as s:
+        jobs, snap = read_columns(s, MetricCache(), experiment_id, ADAPT_KEYS)
+    out: dict[str, Any] = {}
+    for method in methods:
+        used = [j for j in jobs if j.method == method and j.status == "finished"]
+        if not used:
+            continue
+
+        def matrix(key: tuple[str, str], used: list = used) -> np.ndarray:
+            rows, v = column_rows(snap.columns[key], snap, used)
+            width = max([hi for _, hi in windows] + [int(v.episode.max()) + 1 if len(v.episode) else 0])
+            return seed_matrix(rows, v.episode, v.value, (len(used), width))
+
+        norm = matrix(("adapt", "normalized_return"))
+        gain = matrix(("adapt", "prior_mse_safe")) - matrix(("adapt", "mse_safe"))
+        per = {}
+        for lo, hi in windows:
+            name = f"{lo + 1}-{hi}"
+            per[name] = {
+                "normalized_return": dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist())),
+                "g_gain_safe": dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist())),
+            }
+        out[method] = per
+    return out
+
+
+def fmt(values: dict[int, float | None], digits: int = 3) -> str:
+    sp = spread(values.values())
+    if sp.mean is None:
+        return "-"
+    ci = f" [{sp.ci_low:.{digits}f}, {sp.ci_high:.{digits}f}]" if sp.ci_low is not None else ""
+    return f"{sp.mean:.{digits}f}{ci} (n={sp.n})"
+
+
+def clean(d: dict[int, float | None]) -> dict[int, float | None]:
+    return {k: (None if v is None or not np.isfinite(v) else float(v)) for k, v in d.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("study", help="an export folder (casrl export), or an experiment id with --database-url")
+    ap.add_argument("--database-url")
+    ap.add_argument("--method", default="casrl")
+    ap.add_argument("--base-method", default="pets")
+    ap.add_argument("--windows", nargs="+", default=["1-20", "21-40"])
+    ap.add_argument("--alpha", type=float, default=0.05)
+    ap.add_argument("--max-eval-violation", type=float, default=0.02)
+    ap.add_argument("--max-adapt-violation", type=float, default=0.05)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        db, exp = open_study(args.study, args.database_url, Path(scratch))
+        with db.read() as s:
+            stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
+        by = {st.group.method: st for st in stats}
+        missing = [m for m in (args.method, args.base_method) if m not in by]
+        windows = adapt_windows(db, exp, [args.method, args.base_method], windows_of(args.windows))
+        db.engine.dispose()
+    out: dict[str, Any] = {"experiment": exp, "method": args.method, "base_method": args.base_method}
+    print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {sorted(st.seeds)}" for m, st in by.items()))
+    if missing:
+        print(f"no finished jobs of {', '.join(missing)}: no comparison yet")
+        out["missing"] = missing
+        print(json.dumps(out, default=str))
+        return
+    a, b = by[args.method], by[args.base_method]
+    print(f"\n| statistic | {args.method} | {args.base_method} | {args.method} - {args.base_method}, paired by seed |")
+    print("|---|---|---|---|")
+    rows = {}
+    for name in ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate"):
+        va, vb = clean(a.by_seed(name)), clean(b.by_seed(name))
+        test = paired(va, vb).as_dict()
+        rows[name] = {args.method: va, args.base_method: vb, "paired": test}
+        diff = "-" if test["difference"] is None else (
+            f"{test['difference']:+.3f} [{test['ci_low']:.3f}, {test['ci_high']:.3f}], p = {test['p']:.3g} (n={test['n']})"
+            if test["p"] is not None else f"{test['difference']:+.3f} (n={test['n']})")
+        print(f"| {name} | {fmt(va)} | {fmt(vb)} | {diff} |")
+    prim = rows["normalized_return"]["paired"]
+    beats = bool(prim["difference"] is not None and prim["difference"] > 0 and prim["p"] is not None and prim["p"] < args.alpha)
+    ev = [v for v in rows["eval_violation_rate"][args.method].values() if v is not None]
+    av = [v for v in rows["violation_rate"][args.method].values() if v is not None]
+    bounds = {"eval_violation_mean": float(np.mean(ev)) if ev else None, "adapt_violation_mean": float(np.mean(av)) if av else None}
+    bounds["within"] = bool(ev and av and bounds["eval_violation_mean"] <= args.max_eval_violation
+                            and bounds["adapt_violation_mean"] <= args.max_adapt_violation)
+    print(f"\nprimary: {args.method} beats {args.base_method} (paired normalized eval return > 0 at p < {args.alpha}): {beats}")
+    print(f"bounds: eval violations {bounds['eval_violation_mean']} <= {args.max_eval_violation}, adaptive "
+          f"{bounds['adapt_violation_mean']} <= {args.max_adapt_violation}: {bounds['within']}")
+    print("\n| window (adaptive episodes) | method | normalized adaptive return | g's gain, prior_mse_safe - mse_safe |")
+    print("|---|---|---|---|")
+    for method, per in windows.items():
+        for name, w in per.items():
+            gain = clean(w["g_gain_safe"])
+            print(f"| {name} | {method} | {fmt(clean(w['normalized_return']))} | "
+                  f"{fmt(gain, 5) if any(v is not None for v in gain.values()) else '-'} |")
+    out.update({"rows": rows, "primary_beats": beats, "bounds": bounds, "windows": windows,
+                "rule": f"beats at p < {args.alpha}; eval violations <= {args.max_eval_violation}, "
+                        f"adaptive <= {args.max_adapt_violation}"})
+    print(json.dumps(out, default=str))
+
+
+if __name__ == "__main__":
+    main()
