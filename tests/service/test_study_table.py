@@ -1,0 +1,71 @@
+"""``bench/study_table.py`` on the committed casrl-v2 export: the study's table from its raw records.
+
+The study's verdict is read from this script, so it is checked against the same numbers
+computed by hand from the export's ``metrics.csv``: per seed, the mean over the evaluation
+cells whose oracle return is at least 100 of (method's return / oracle's), and per window
+the same over the adaptive episodes.  The export holds the oracle at seeds 0-4 and PETS at
+seeds 0 and 1 (more as the study finishes), which is enough to compare PETS with the oracle.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from collections import defaultdict
+
+import pytest
+
+from svc_helpers import ROOT
+
+STUDY = ROOT / "docs" / "data" / "casrl-v2"
+
+
+def table(*args: str) -> tuple[int, dict, str]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "study_table.py"), str(STUDY), *args],
+                         capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    lines = out.stdout.strip().splitlines()
+    return out.returncode, (json.loads(lines[-1]) if out.returncode == 0 and lines else {}), out.stdout + out.stderr
+
+
+def by_hand(method: str, phase: str, episodes: range | None = None) -> dict[int, float]:
+    """Per seed: mean of return / oracle return over the feasible episodes (oracle >= 100)."""
+    ret: dict[tuple[str, int, int, str], float] = {}
+    finished = {j["id"] for j in json.loads((STUDY / "jobs.json").read_text()) if j["status"] == "finished"}
+    with (STUDY / "metrics.csv").open() as f:
+        for r in csv.DictReader(f):
+            if r["name"] == "return" and r["phase"] == phase and r["job_id"] in finished:
+                ret[(r["method"], int(r["seed"]), int(r["episode"]), r["cell"])] = float(r["value"])
+    ratios: dict[int, list[float]] = defaultdict(list)
+    for (m, seed, ep, cell), v in ret.items():
+        oracle = ret.get(("oracle", seed, ep, cell))
+        if m == method and oracle is not None and oracle >= 100.0 and (episodes is None or ep in episodes):
+            ratios[seed].append(v / oracle)
+    return {s: sum(x) / len(x) for s, x in ratios.items()}
+
+
+def test_the_table_is_the_export_read_by_hand() -> None:
+    rc, out, text = table("--method", "pets", "--base-method", "oracle", "--windows", "1-20", "21-40")
+    assert rc == 0, text
+    rows = out["rows"]["normalized_return"]
+    expect = by_hand("pets", "eval")
+    assert len(expect) >= 2
+    got = {int(k): v for k, v in rows["pets"].items()}
+    assert got.keys() == expect.keys() and all(abs(got[s] - expect[s]) < 1e-9 for s in expect), (got, expect)
+    assert all(v == pytest.approx(1.0) for v in rows["oracle"].values())
+    assert rows["paired"]["n"] == len(expect) and rows["paired"]["difference"] < 0
+    assert not out["primary_beats"]  # PETS does not beat the planner on the true dynamics
+    for name, episodes in (("1-20", range(0, 20)), ("21-40", range(20, 40))):
+        window = {int(k): v for k, v in out["windows"]["pets"][name]["normalized_return"].items()}
+        hand = by_hand("pets", "adapt", episodes)
+        assert all(abs(window[s] - hand[s]) < 1e-9 for s in hand), (name, window, hand)
+    assert "| 21-40 | pets |" in text
+
+
+def test_a_method_without_finished_jobs_says_so() -> None:
+    rc, out, text = table("--method", "maml")
+    assert rc == 0, text
+    assert out["missing"] == ["maml"] and "no comparison yet" in text
