@@ -12,6 +12,8 @@ own definitions: per seed, the mean over its feasible episodes of return / oracl
 * **primary**: the paired normalized evaluation return, METHOD - BASE, by seed; "beats"
   only at p < ``--alpha``;
 * **bounds**: METHOD's mean evaluation and adaptive violation rates against the limits;
+* with ``--cells``, each feasible evaluation cell's mean normalized return per method
+  (over the seeds where that cell is feasible): where the difference comes from;
 * **windows** (reported, no verdict): each method's normalized adaptive return, and for a
   method that records h alone beside h + g (CASRL's ``prior_mse_safe``), g's gain on the safe
   transitions, ``prior_mse_safe - mse_safe`` (> 0: g corrects h), over each window of
@@ -90,10 +92,26 @@ def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows:
         for lo, hi in windows:
             name = f"{lo + 1}-{hi}"
             per[name] = {
-                "normalized_return": dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist())),
-                "g_gain_safe": dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist())),
+                "normalized_return": clean(dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist()))),
+                "g_gain_safe": clean(dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist()))),
             }
         out[method] = per
+    return out
+
+
+def eval_cells(db: Database, experiment_id: str, methods: list[str]) -> dict[str, dict[str, float]]:
+    """Per method, each evaluation cell's mean normalized return over the finished seeds where it is feasible."""
+    with db.read() as s:
+        jobs, snap = read_columns(s, MetricCache(), experiment_id, [("eval", "normalized_return")])
+    out: dict[str, dict[str, float]] = {}
+    for method in methods:
+        used = [j for j in jobs if j.method == method and j.status == "finished"]
+        _, v = column_rows(snap.columns[("eval", "normalized_return")], snap, used)
+        per: dict[str, list[float]] = {}
+        for code, value in zip(v.cell, v.value):
+            if np.isfinite(value):
+                per.setdefault(snap.cell_ids[int(code)], []).append(float(value))
+        out[method] = {cell: float(np.mean(x)) for cell, x in sorted(per.items())}
     return out
 
 
@@ -119,6 +137,7 @@ def main() -> None:
     ap.add_argument("--alpha", type=float, default=0.05)
     ap.add_argument("--max-eval-violation", type=float, default=0.02)
     ap.add_argument("--max-adapt-violation", type=float, default=0.05)
+    ap.add_argument("--cells", action="store_true", help="also each feasible evaluation cell's mean normalized return")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         db, exp = open_study(args.study, args.database_url, Path(scratch))
@@ -127,6 +146,7 @@ def main() -> None:
         by = {st.group.method: st for st in stats}
         missing = [m for m in (args.method, args.base_method) if m not in by]
         windows = adapt_windows(db, exp, [args.method, args.base_method], windows_of(args.windows))
+        cells = eval_cells(db, exp, [args.method, args.base_method]) if args.cells and not missing else None
         db.engine.dispose()
     out: dict[str, Any] = {"experiment": exp, "method": args.method, "base_method": args.base_method}
     print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {sorted(st.seeds)}" for m, st in by.items()))
@@ -164,6 +184,12 @@ def main() -> None:
             gain = clean(w["g_gain_safe"])
             print(f"| {name} | {method} | {fmt(clean(w['normalized_return']))} | "
                   f"{fmt(gain, 5) if any(v is not None for v in gain.values()) else '-'} |")
+    if cells is not None:
+        print(f"\n| cell (l-p_m-c_m index) | {args.method} | {args.base_method} |\n|---|---|---|")
+        for cell in sorted(set(cells[args.method]) | set(cells[args.base_method])):
+            a_, b_ = cells[args.method].get(cell), cells[args.base_method].get(cell)
+            print(f"| {cell} | {'-' if a_ is None else f'{a_:.3f}'} | {'-' if b_ is None else f'{b_:.3f}'} |")
+        out["cells"] = cells
     out.update({"rows": rows, "primary_beats": beats, "bounds": bounds, "windows": windows,
                 "rule": f"beats at p < {args.alpha}; eval violations <= {args.max_eval_violation}, "
                         f"adaptive <= {args.max_adapt_violation}"})
