@@ -6,11 +6,9 @@
 # (docs/probes.md, "The casrl-v2 study") was written before its CASRL jobs ran; its PETS and oracle jobs went first.
 # Budget: 40 adaptive episodes, the least the issue accepts; the paper trains 100. Each job
 # pre-trains once per seed (the pre-training cache). Evaluation is the study's 3 x 3 x 3 grid,
-# played in lockstep (docs/lockstep.md). Cost, estimated (not measured at this budget) from the compute
-# issue's per-episode figures for the committed study (about 110 s per adaptive CASRL episode and 52 s per
-# evaluation episode, one core of an AMD EPYC host): about 1.7 core-hours per CASRL job; a PETS job took
-# 0.32 core-hours at 20 adaptive episodes and takes more at 40 (its refit grows with the data). So roughly
-# 10 core-hours for the 10 learning jobs.
+# played in lockstep (docs/lockstep.md). Measured cost (2026-12-24, an AMD EPYC with AVX-512 beside a
+# second worker): 0.32-0.36 core-hours per CASRL job, 0.06-0.15 per PETS job on that host (PETS at seeds
+# 0 and 1 ran on an AVX2 host, where it took 0.27-0.34). Outcome: docs/probes.md, "The casrl-v2 study".
 name: casrl-v2-cartpole
 env: cartpole
 methods:

@@ -1,6 +1,9 @@
 name: casrl-v2-cartpole
 env: cartpole
 methods:
+- name: casrl
+  overrides:
+    anp.replay_pretrain: true
 - name: pets
   overrides: {}
 - name: oracle
@@ -25,4 +28,4 @@ resources:
   threads: 1
   queue: null
   timeout_s: null
-priority: low
+priority: normal
