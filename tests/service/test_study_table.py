@@ -69,3 +69,15 @@ def test_a_method_without_finished_jobs_says_so() -> None:
     rc, out, text = table("--method", "maml")
     assert rc == 0, text
     assert out["missing"] == ["maml"] and "no comparison yet" in text
+
+
+def test_the_committed_verdict_is_rebuilt() -> None:
+    """docs/probes.md's outcome of the casrl-v2 study, from the export by the one command."""
+    rc, out, text = table()
+    assert rc == 0, text
+    prim = out["rows"]["normalized_return"]["paired"]
+    assert prim["n"] == 5 and abs(prim["difference"] - (-0.004)) < 0.001 and abs(prim["p"] - 0.917) < 0.01, prim
+    assert not out["primary_beats"] and out["bounds"]["within"]
+    expect = by_hand("casrl", "eval")
+    got = {int(k): v for k, v in out["rows"]["normalized_return"]["casrl"].items()}
+    assert all(abs(got[s] - expect[s]) < 1e-9 for s in expect) and len(expect) == 5
