@@ -174,7 +174,13 @@ def run_lockstep(
 
 
 def _episode_record(env: Any, method: Method, plan: EpisodePlan, trace: _Trace, wall_s: float) -> dict[str, Any]:
-    """The episode's metrics record; the method learns from the episode here (after its prediction errors)."""
+    """The episode's metrics record; the method learns from the episode here (after its prediction errors).
+
+    ``wall_s`` is the time the episode was played in; the time spent here, scoring and learning
+    from it (g's updates, h's refits), is added to it, so a job's summed ``wall_s`` (its cost)
+    counts the learning too.
+    """
+    t0 = time.perf_counter()
     episode = Episode(
         torch.as_tensor(np.stack(trace.obs), dtype=torch.float32),
         torch.as_tensor(np.stack(trace.act), dtype=torch.float32),
@@ -185,6 +191,7 @@ def _episode_record(env: Any, method: Method, plan: EpisodePlan, trace: _Trace, 
     mse_safe, mse_unsafe = method.prediction_errors(episode)  # before learning from it
     parts = method.component_errors(episode)
     train_info = method.end_episode(episode, plan.phase)
+    wall_s += time.perf_counter() - t0
     violations = int(episode.unsafe.sum())
     info = trace.info
     metrics = {

@@ -6,9 +6,9 @@
 # (docs/probes.md, "The casrl-v2 study") was written before its CASRL jobs ran; its PETS and oracle jobs went first.
 # Budget: 40 adaptive episodes, the least the issue accepts; the paper trains 100. Each job
 # pre-trains once per seed (the pre-training cache). Evaluation is the study's 3 x 3 x 3 grid,
-# played in lockstep (docs/lockstep.md). Measured cost (2026-12-24, an AMD EPYC with AVX-512 beside a
-# second worker): 0.32-0.36 core-hours per CASRL job, 0.06-0.15 per PETS job on that host (PETS at seeds
-# 0 and 1 ran on an AVX2 host, where it took 0.27-0.34). Outcome: docs/probes.md, "The casrl-v2 study".
+# played in lockstep (docs/lockstep.md). Measured (2026-12-24, start to finish of each job beside a second
+# worker): a CASRL job 22.3-25.0 min on an AMD EPYC with AVX-512, pre-training included; PETS 4.9-8.1 min
+# there and 22.6-29.5 min on the AVX2 host that ran seeds 0 and 1. Outcome: docs/probes.md, "The casrl-v2 study".
 name: casrl-v2-cartpole
 env: cartpole
 methods:

@@ -74,6 +74,33 @@ def test_casrl_reports_its_prior_alone_beside_h_plus_g_once_g_is_trained(full_ru
     assert any(m["prior_mse_safe"] != m["mse_safe"] for m in later)  # g's residual moves the predictions
 
 
+def test_an_episodes_wall_time_counts_its_learning():
+    """``wall_s`` is what a job's cost sums: g's updates after an adaptive episode (and h's fits after a
+    pre-training one) are part of the episode's time, not left out because they run after it is played."""
+    from casrl.methods.casrl import CASRL
+
+    learned: list[float] = []
+    real = CASRL.end_episode
+
+    def timed(self, episode, phase):  # the real learning step, timed from outside
+        import time
+
+        t0 = time.perf_counter()
+        out = real(self, episode, phase)
+        learned.append(time.perf_counter() - t0)
+        return out
+
+    sink = ListSink()
+    CASRL.end_episode = timed
+    try:
+        run(_spec(overrides={"anp.updates_per_episode": 60}), sink, MemoryCheckpointStore())
+    finally:
+        CASRL.end_episode = real
+    walls = [r["metrics"]["wall_s"] for r in sink.records]
+    assert len(walls) == len(learned)
+    assert all(w >= t for w, t in zip(walls, learned)), list(zip(walls, learned))
+
+
 def test_same_seed_same_numbers(full_run):
     sink = ListSink()
     run(_spec(), sink, MemoryCheckpointStore())
