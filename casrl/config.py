@@ -16,36 +16,18 @@ from __future__ import annotations
 
 import copy
 import inspect
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, SerializerFunctionWrapHandler, model_serializer, model_validator
+from pydantic import Field, model_validator
 
 from casrl.planning.cem import CEMConfig
+from casrl.config_section import Section
 from casrl.planning.mpc import PlannerConfig
 
 
-class _Strict(BaseModel):
-    """A config section: unknown keys are an error.
-
-    ``added_later`` names fields added after jobs were run without them, whose default
-    reproduces what those jobs computed.  At their default they are left out of the dump,
-    so a configuration that does not use them keeps the very JSON, hence the checkpoint
-    fingerprint and the service's run key, that it had before the field existed.  Such a
-    field needs a plain ``default`` (not a ``default_factory``), which the check compares to.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-    added_later: ClassVar[frozenset[str]] = frozenset()
-
-    # no return annotation: one would replace every section's serialization JSON schema by "object"
-    @model_serializer(mode="wrap")
-    def _omit_added_later_at_default(self, handler: SerializerFunctionWrapHandler):  # noqa: ANN202
-        data = handler(self)
-        for name in self.added_later:
-            if name in data and getattr(self, name) == type(self).model_fields[name].default:
-                del data[name]
-        return data
+#: every section's base (``casrl.config_section.Section``): strict keys, late fields left out at their default
+_Strict = Section
 
 
 class EnvConfig(_Strict):

@@ -151,3 +151,28 @@ def test_rewards_and_unsafe_flags_score_each_step_from_its_own_input_and_output(
         assert not torch.equal(roll.final[..., 0], r.sum(-1))
     if joint:  # the prior rows take the same steps from the same start, shuffled by the same permutations
         assert torch.equal(roll.prior_unsafe, roll.unsafe)
+
+
+def test_a_constraint_horizon_judges_only_its_first_steps():
+    """``planner.constraint_horizon = k``: a plan that enters the unsafe set only after step k costs no
+    lambda, one that enters it within k steps still does; at None every step of the horizon counts."""
+    task = PointTask()
+
+    def planner(k):
+        cfg = PlannerConfig(horizon=8, particles=1, cvar_alpha=1.0, action_cost=0.0, dtype="float32",
+                            learned_constraint=True, prior_constraint=False, constraint_horizon=k)
+        return MPCPlanner(task, CEMConfig(population=10, elites=2, iterations=1), cfg,
+                          torch.Generator().manual_seed(0), members=1, device=torch.device("cpu"))
+
+    straight = torch.tensor([[1.0, 0.0]]).expand(1, 8, 2)  # 0.1 per step along x: inside the obstacle at x = 0.4..0.6
+    start = torch.zeros(2)
+    full, short = planner(None), planner(3)
+    late = short.score(start, exact_step, straight, with_prior=False) - full.score(start, exact_step, straight, with_prior=False)
+    assert late.item() == pytest.approx(3 * full.lam)  # steps 4, 5 and 6 no longer penalised
+    early = torch.tensor([0.25, 0.0])  # inside from the first step: the first 3 steps still cost lambda
+    assert (short.score(early, exact_step, straight, with_prior=False)
+            < short.score(early, exact_step, torch.zeros(1, 8, 2), with_prior=False)).all()
+    assert planner(8).score(start, exact_step, straight, with_prior=False).item() == pytest.approx(
+        full.score(start, exact_step, straight, with_prior=False).item())
+    # left out of the dump at its default (run keys unchanged), kept when set
+    assert "constraint_horizon" not in PlannerConfig().model_dump() and PlannerConfig(constraint_horizon=3).model_dump()["constraint_horizon"] == 3

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from casrl.config_section import Section
 from casrl.envs.task import TaskSpec
 from casrl.planning.cem import CEM, CEMConfig, StopCheck, check_stop, drive
 from casrl.planning.objective import augmented_return, cvar, default_lambda
@@ -110,8 +111,8 @@ LEARNED_ONLY = Constraints(True, False)
 Propagation = Literal["sampled", "member_mean", "ensemble_mean"]
 
 
-class PlannerConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class PlannerConfig(Section):
+    added_later = frozenset({"constraint_horizon"})
 
     horizon: int = Field(20, ge=1, le=1000)
     particles: int = Field(20, ge=1, le=10_000)
@@ -133,6 +134,10 @@ class PlannerConfig(BaseModel):
     cvar_alpha: float = Field(0.2, gt=0.0, le=1.0, description="1.0 = risk-neutral mean over particles")
     lam: float | None = Field(None, ge=0.0, description="penalty weight; None = 2 * max|r| * horizon")
     delta: float = Field(0.0, ge=0.0, lt=1.0, description="allowed Pr(unsafe) per step")
+    constraint_horizon: int | None = Field(
+        None, ge=1, description="the state constraints judge only the first k steps of the horizon (None = all); "
+        "a deviation from the paper, whose constraints span the reward's horizon (docs/probes.md)"
+    )
     action_cost: float = Field(0.01, ge=0.0, description="planning reward -= action_cost * ||a||^2")
     learned_constraint: bool = True
     prior_constraint: bool = True
@@ -281,11 +286,18 @@ class MPCPlanner:
             rewards,
             self.lam,
             cfg.delta,
-            unsafe_learned=unsafe,
-            unsafe_prior=prior_unsafe,
+            unsafe_learned=self._within_constraint_horizon(unsafe),
+            unsafe_prior=self._within_constraint_horizon(prior_unsafe),
             action_oob=~inside.all(-1) if cfg.action_constraint else None,
         )
         return cvar(values, cfg.cvar_alpha)
+
+    def _within_constraint_horizon(self, unsafe: torch.Tensor | None) -> torch.Tensor | None:
+        """``(pop, particles, H)`` unsafe flags with the steps past ``constraint_horizon`` cleared."""
+        k = self.cfg.constraint_horizon
+        if unsafe is None or k is None or k >= unsafe.shape[-1]:
+            return unsafe
+        return torch.cat([unsafe[..., :k], torch.zeros_like(unsafe[..., k:])], -1)
 
     @torch.no_grad()
     def plan(
