@@ -1,0 +1,34 @@
+name: probe-b7-cartpole-constraint-horizon
+env: cartpole
+methods:
+- name: casrl
+  overrides:
+    anp.replay_pretrain: true
+    planner.constraint_horizon: 10
+- name: oracle
+  overrides: {}
+seeds:
+- 13
+- 14
+- 15
+- 16
+- 17
+episodes: null
+preset: study
+overrides:
+  adapt_episodes: 6
+grid:
+  mode: grid
+  size:
+    l: 1
+    p_m: 3
+    c_m: 1
+  axes: null
+  episodes_per_cell: 1
+  sample_episodes: null
+resources:
+  device: cpu
+  threads: 1
+  queue: null
+  timeout_s: null
+priority: normal
