@@ -41,16 +41,13 @@ from casrl.run import build_schedule, resolve_config, run_episode, run_lockstep 
 FEASIBLE_MIN = 100.0
 
 
-def eval_returns(export: Path, job_id: str | None, method: str | None = None, seed: int | None = None) -> dict[str, float]:
-    """Cell -> evaluation return of one job (by id, or by method and seed)."""
-    out = {}
+def eval_returns(export: Path) -> dict[tuple[str, str, int], dict[str, float]]:
+    """(job id, method, seed) -> cell -> evaluation return, every job's, in one read of ``metrics.csv``."""
+    out: dict[tuple[str, str, int], dict[str, float]] = {}
     with (export / "metrics.csv").open() as f:
         for r in csv.DictReader(f):
-            if r["phase"] != "eval" or r["name"] != "return":
-                continue
-            if (job_id is not None and r["job_id"] == job_id) or (
-                    job_id is None and r["method"] == method and int(r["seed"]) == seed):
-                out[r["cell"]] = float(r["value"])
+            if r["phase"] == "eval" and r["name"] == "return":
+                out.setdefault((r["job_id"], r["method"], int(r["seed"])), {})[r["cell"]] = float(r["value"])
     return out
 
 
@@ -68,8 +65,9 @@ def main() -> None:
         raise SystemExit(f"{args.job}: not in {args.export / 'jobs.json'}")
     spec = RunSpec.model_validate(job["run_spec"])
     cfg = resolve_config(spec)
-    recorded = eval_returns(args.export, args.job)
-    oracle = eval_returns(args.export, None, "oracle", spec.seed)
+    returns = eval_returns(args.export)
+    recorded = next((v for (job_id, _, _), v in returns.items() if job_id == args.job), {})
+    oracle = next((v for (_, method, seed), v in returns.items() if method == "oracle" and seed == spec.seed), {})
     cls = method_class(spec.method)
     plans = [p for p in build_schedule(cfg, spec.env, spec.seed, cls.pretrains) if p.phase == "eval"
              and (not args.feasible_only or oracle.get(p.cell, 0.0) >= FEASIBLE_MIN)]

@@ -94,9 +94,8 @@ def main() -> None:
 
     per_seed = paired({s: float(lock[i].mean()) for i, s in enumerate(seeds)},
                       {s: float(seq[i].mean()) for i, s in enumerate(seeds)}).as_dict()
-    per_episode = stats.ttest_rel(lock.ravel(), seq.ravel())
-    diff = lock.ravel() - seq.ravel()
-    half = float(stats.t.ppf(0.975, diff.size - 1) * diff.std(ddof=1) / np.sqrt(diff.size))
+    # every (seed, cell) episode as its own pair: the same paired test, over 135 pairs instead of 5
+    per_episode = paired(dict(enumerate(lock.ravel().tolist())), dict(enumerate(seq.ravel().tolist()))).as_dict()
     ks = stats.ks_2samp(lock.ravel(), seq.ravel())
     feasible_agree = float(np.mean((lock >= FEASIBLE_MIN) == (seq >= FEASIBLE_MIN)))
     print(f"\n{'cell':>8s} {'sequential':>11s} {'lockstep':>9s} {'difference':>11s}")
@@ -107,9 +106,7 @@ def main() -> None:
         "benchmark": "oracle_lockstep", "seeds": args.seeds, "cells": len(cells), "overrides": base,
         "mean_return": {"sequential": round(float(seq.mean()), 2), "lockstep": round(float(lock.mean()), 2)},
         "per_seed_paired": per_seed,
-        "per_episode_paired": {"n": int(diff.size), "difference": round(float(diff.mean()), 3),
-                               "ci_low": round(float(diff.mean()) - half, 3), "ci_high": round(float(diff.mean()) + half, 3),
-                               "p": round(float(per_episode.pvalue), 4)},
+        "per_episode_paired": per_episode,
         "ks": {"statistic": round(float(ks.statistic), 4), "p": round(float(ks.pvalue), 4)},
         "feasibility_agreement": round(feasible_agree, 3),
         "max_cell_abs_difference": round(float(np.abs(lock.mean(0) - seq.mean(0)).max()), 2),

@@ -37,11 +37,12 @@ import numpy as np  # noqa: E402
 
 from service.core.db import Database, migrate  # noqa: E402
 from service.core.settings import Settings  # noqa: E402
-from service.results.aggregate import row_means, seed_matrix, spread  # noqa: E402
+from service.results.aggregate import cell_means, row_means, spread  # noqa: E402
 from service.results.cache import MetricCache  # noqa: E402
-from service.results.jobs import column_rows, read_columns  # noqa: E402
+from service.results.jobs import column_rows, episode_matrix, read_columns  # noqa: E402
 from service.results.significance import paired  # noqa: E402
 from service.results.summary import seed_stats  # noqa: E402
+from service.results.summary_table import cell  # noqa: E402
 from service.results.transfer import import_export, read_manifest  # noqa: E402
 
 ADAPT_KEYS = [("adapt", "normalized_return"), ("adapt", "mse_safe"), ("adapt", "prior_mse_safe")]
@@ -81,13 +82,12 @@ def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows:
         if not used:
             continue
 
-        def matrix(key: tuple[str, str], used: list = used) -> np.ndarray:
-            rows, v = column_rows(snap.columns[key], snap, used)
-            width = max([hi for _, hi in windows] + [int(v.episode.max()) + 1 if len(v.episode) else 0])
-            return seed_matrix(rows, v.episode, v.value, (len(used), width))
-
-        norm = matrix(("adapt", "normalized_return"))
-        gain = matrix(("adapt", "prior_mse_safe")) - matrix(("adapt", "mse_safe"))
+        width = max(hi for _, hi in windows)
+        norm, learned, prior = (episode_matrix(snap.columns[k], snap, used, width) for k in ADAPT_KEYS)
+        width = max(m.shape[1] for m in (norm, learned, prior))
+        norm, learned, prior = (np.pad(m, ((0, 0), (0, width - m.shape[1])), constant_values=np.nan)
+                                for m in (norm, learned, prior))
+        gain = prior - learned
         per = {}
         for lo, hi in windows:
             name = f"{lo + 1}-{hi}"
@@ -106,21 +106,18 @@ def eval_cells(db: Database, experiment_id: str, methods: list[str]) -> dict[str
     out: dict[str, dict[str, float]] = {}
     for method in methods:
         used = [j for j in jobs if j.method == method and j.status == "finished"]
-        _, v = column_rows(snap.columns[("eval", "normalized_return")], snap, used)
-        per: dict[str, list[float]] = {}
-        for code, value in zip(v.cell, v.value):
-            if np.isfinite(value):
-                per.setdefault(snap.cell_ids[int(code)], []).append(float(value))
-        out[method] = {cell: float(np.mean(x)) for cell, x in sorted(per.items())}
+        rows, v = column_rows(snap.columns[("eval", "normalized_return")], snap, used)
+        per_seed = cell_means(v.cell, rows, v.value, max(len(snap.cell_ids), 1), len(used))  # (seeds, cells)
+        seen = np.isfinite(per_seed).any(0)
+        with np.errstate(invalid="ignore"):
+            means = np.nanmean(np.where(seen, per_seed, 0.0), 0)
+        out[method] = {snap.cell_ids[c]: float(means[c]) for c in np.flatnonzero(seen)}
     return out
 
 
-def fmt(values: dict[int, float | None], digits: int = 3) -> str:
-    sp = spread(values.values())
-    if sp.mean is None:
-        return "-"
-    ci = f" [{sp.ci_low:.{digits}f}, {sp.ci_high:.{digits}f}]" if sp.ci_low is not None else ""
-    return f"{sp.mean:.{digits}f}{ci} (n={sp.n})"
+def fmt(values: dict[int, float | None], percent: bool = False) -> str:
+    """The summary's own cell (``summary_table.cell``): mean [95 % interval] (n seeds)."""
+    return cell(spread(values.values()).as_dict(), percent)
 
 
 def clean(d: dict[int, float | None]) -> dict[int, float | None]:
@@ -166,7 +163,8 @@ def main() -> None:
         diff = "-" if test["difference"] is None else (
             f"{test['difference']:+.3f} [{test['ci_low']:.3f}, {test['ci_high']:.3f}], p = {test['p']:.3g} (n={test['n']})"
             if test["p"] is not None else f"{test['difference']:+.3f} (n={test['n']})")
-        print(f"| {name} | {fmt(va)} | {fmt(vb)} | {diff} |")
+        rate = name.endswith("violation_rate")
+        print(f"| {name} | {fmt(va, rate)} | {fmt(vb, rate)} | {diff} |")
     prim = rows["normalized_return"]["paired"]
     beats = bool(prim["difference"] is not None and prim["difference"] > 0 and prim["p"] is not None and prim["p"] < args.alpha)
     ev = [v for v in rows["eval_violation_rate"][args.method].values() if v is not None]
@@ -183,7 +181,7 @@ def main() -> None:
         for name, w in per.items():
             gain = clean(w["g_gain_safe"])
             print(f"| {name} | {method} | {fmt(clean(w['normalized_return']))} | "
-                  f"{fmt(gain, 5) if any(v is not None for v in gain.values()) else '-'} |")
+                  f"{fmt(gain)} |")
     if cells is not None:
         print(f"\n| cell (l-p_m-c_m index) | {args.method} | {args.base_method} |\n|---|---|---|")
         for cell in sorted(set(cells[args.method]) | set(cells[args.base_method])):

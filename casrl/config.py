@@ -21,21 +21,19 @@ from typing import Any, Literal
 import yaml
 from pydantic import Field, model_validator
 
-from casrl.planning.cem import CEMConfig
 from casrl.config_section import Section
+from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import PlannerConfig
 
 
-#: every section's base (``casrl.config_section.Section``): strict keys, late fields left out at their default
-_Strict = Section
 
 
-class EnvConfig(_Strict):
+class EnvConfig(Section):
     episode_steps: int | None = Field(None, ge=1, description="None = the environment's own (200)")
     kwargs: dict[str, Any] = Field(default_factory=dict, description="extra constructor arguments")
 
 
-class EnsembleConfig(_Strict):
+class EnsembleConfig(Section):
     added_later = frozenset({"input_std_floor", "delta_std_floor", "refit_in_adapt"})
 
     members: int = Field(5, ge=1, le=100)
@@ -65,7 +63,7 @@ class EnsembleConfig(_Strict):
     )
 
 
-class ANPConfig(_Strict):
+class ANPConfig(Section):
     added_later = frozenset({"input_clip"})
 
     @model_validator(mode="after")
@@ -102,7 +100,7 @@ class ANPConfig(_Strict):
     pretrain_updates: int = Field(200, ge=0, description="updates on T_pre data so g starts near zero residual")
 
 
-class PretrainConfig(_Strict):
+class PretrainConfig(Section):
     random_episodes: int = Field(3, ge=0, description="uniform-random-action episodes in T_pre")
     mpc_episodes: int = Field(3, ge=0, description="unconstrained MPC episodes on h in T_pre")
     constrained_mpc_episodes: int = Field(
@@ -114,7 +112,7 @@ class PretrainConfig(_Strict):
         return self.random_episodes + self.mpc_episodes + self.constrained_mpc_episodes
 
 
-class EvalConfig(_Strict):
+class EvalConfig(Section):
     added_later = frozenset({"lockstep"})
 
     mode: Literal["grid", "sample"] = "grid"
@@ -130,7 +128,7 @@ class EvalConfig(_Strict):
     )
 
 
-class Config(_Strict):
+class Config(Section):
     env: EnvConfig = Field(default_factory=EnvConfig)
     pretrain: PretrainConfig = Field(default_factory=PretrainConfig)
     adapt_episodes: int = Field(30, ge=0, le=100_000)

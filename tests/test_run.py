@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -74,7 +75,7 @@ def test_casrl_reports_its_prior_alone_beside_h_plus_g_once_g_is_trained(full_ru
     assert any(m["prior_mse_safe"] != m["mse_safe"] for m in later)  # g's residual moves the predictions
 
 
-def test_an_episodes_wall_time_counts_its_learning():
+def test_an_episodes_wall_time_counts_its_learning(monkeypatch):
     """``wall_s`` is what a job's cost sums: g's updates after an adaptive episode (and h's fits after a
     pre-training one) are part of the episode's time, not left out because they run after it is played."""
     from casrl.methods.casrl import CASRL
@@ -83,19 +84,14 @@ def test_an_episodes_wall_time_counts_its_learning():
     real = CASRL.end_episode
 
     def timed(self, episode, phase):  # the real learning step, timed from outside
-        import time
-
         t0 = time.perf_counter()
         out = real(self, episode, phase)
         learned.append(time.perf_counter() - t0)
         return out
 
+    monkeypatch.setattr(CASRL, "end_episode", timed)
     sink = ListSink()
-    CASRL.end_episode = timed
-    try:
-        run(_spec(overrides={"anp.updates_per_episode": 60}), sink, MemoryCheckpointStore())
-    finally:
-        CASRL.end_episode = real
+    run(_spec(overrides={"anp.updates_per_episode": 60}), sink, MemoryCheckpointStore())
     walls = [r["metrics"]["wall_s"] for r in sink.records]
     assert len(walls) == len(learned)
     assert all(w >= t for w, t in zip(walls, learned)), list(zip(walls, learned))

@@ -22,6 +22,7 @@ from casrl.run import PHASES
 from service.core import queries
 from service.core.models import JOB_STATUSES
 from service.core.queries import JobState
+from service.results.aggregate import seed_matrix
 from service.results.cache import ColumnView, MetricCache, Snapshot
 from service.results.ceiling import CEILING_METRICS, FEASIBLE_MIN, derive
 
@@ -155,6 +156,14 @@ def column_rows(view: ColumnView, snap: Snapshot, jobs: list[JobState]) -> tuple
     rows = lookup[view.job] if len(view.job) else np.empty(0, dtype=np.int64)
     keep = rows >= 0
     return rows[keep], ColumnView(view.job[keep], view.episode[keep], view.cell[keep], view.value[keep])
+
+
+def episode_matrix(view: ColumnView, snap: Snapshot, jobs: list[JobState], min_width: int = 0) -> np.ndarray:
+    """The column as a NaN-filled ``(jobs, episodes)`` matrix, at least ``min_width`` episodes wide
+    (the planned episodes, so a seed that has written fewer still has its row's full width)."""
+    rows, v = column_rows(view, snap, jobs)
+    width = max(min_width, int(v.episode.max()) + 1 if len(v.episode) else 0)
+    return seed_matrix(rows, v.episode, v.value, (len(jobs), width))
 
 
 def job_detail(job: JobState, episodes: np.ndarray) -> dict[str, Any]:

@@ -8,9 +8,9 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from casrl.run import PHASES
-from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread
+from service.results.aggregate import CI_KIND, row_means, spread
 from service.results.cache import MetricCache
-from service.results.jobs import job_groups, read_columns, column_rows, used_jobs
+from service.results.jobs import episode_matrix, job_groups, read_columns, used_jobs
 
 MODEL_ERRORS = ("mse_safe", "mse_unsafe")
 
@@ -28,12 +28,11 @@ def model_error(
         for phase in PHASES:
             entry: dict[str, Any] = {}
             for name in MODEL_ERRORS:
-                rows, v = column_rows(snap.columns[(phase, name)], snap, used)
-                if not len(rows):
+                m = episode_matrix(snap.columns[(phase, name)], snap, used)
+                if not m.shape[1]:
                     continue
-                width = int(v.episode.max()) + 1
-                per_seed = row_means(seed_matrix(rows, v.episode, v.value, (len(used), width)), 0, width)
-                entry[name] = {**spread(per_seed.tolist()).as_dict(), "episodes": int(np.isfinite(v.value).sum())}
+                per_seed = row_means(m, 0, m.shape[1])
+                entry[name] = {**spread(per_seed.tolist()).as_dict(), "episodes": int(np.isfinite(m).sum())}
             if entry:
                 phases[phase] = entry
         out.append({"env": group.env, "method": group.method, "status": group.status_counts(), "phases": phases})

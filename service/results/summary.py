@@ -24,10 +24,11 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from service.core.queries import JobState
-from service.results.aggregate import CI_KIND, row_means, seed_matrix, spread, tolist, window_size
+from service.results.aggregate import CI_KIND, row_means, spread, tolist, window_size
 from service.results.cache import MetricCache, Snapshot
 from service.results.jobs import (
-    DEFAULT_WINDOW, Group, ResultError, column_rows, job_groups, planned_adapt_episodes, read_columns, schedule_key, used_jobs,
+    DEFAULT_WINDOW, Group, ResultError, episode_matrix, job_groups, planned_adapt_episodes, read_columns, schedule_key,
+    used_jobs,
 )
 from service.results.ceiling import FEASIBLE_MIN, ORACLE_METHOD
 from service.results.significance import paired, welch
@@ -113,9 +114,7 @@ def seed_stats(
         planned = max((planned_adapt_episodes(j) for j in used), default=0)
 
         def matrix(key: tuple[str, str]) -> np.ndarray:
-            rows, v = column_rows(snap.columns[key], snap, used)
-            width = max(planned, int(v.episode.max()) + 1 if len(v.episode) else 0)
-            return seed_matrix(rows, v.episode, v.value, (len(used), width))
+            return episode_matrix(snap.columns[key], snap, used, planned)
 
         ret, vio = matrix(("adapt", "return")), matrix(("adapt", "violation_rate"))
         e_ret, e_vio = matrix(("eval", "return")), matrix(("eval", "violation_rate"))
