@@ -64,7 +64,7 @@ class EnsembleConfig(Section):
 
 
 class ANPConfig(Section):
-    added_later = frozenset({"input_clip"})
+    added_later = frozenset({"input_clip", "evidence_gate"})
 
     @model_validator(mode="after")
     def _heads_divide(self) -> ANPConfig:
@@ -98,6 +98,11 @@ class ANPConfig(Section):
         "and g extrapolates (docs/feeding.md)"
     )
     pretrain_updates: int = Field(200, ge=0, description="updates on T_pre data so g starts near zero residual")
+    evidence_gate: bool = Field(
+        False, description="scale g's mean residual by w = max(0, 1 - r_pre / r_ctx), where r_ctx is the mean squared "
+        "residual of h on the current episode's context and r_pre the same on T_pre (1 with an empty context): g "
+        "corrects h only as far as the episode shows h to be wrong (a deviation; docs/probes.md, batch 8)"
+    )
 
 
 class PretrainConfig(Section):

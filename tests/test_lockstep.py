@@ -41,10 +41,11 @@ def _spec(method: str = "casrl", **over) -> RunSpec:
     return RunSpec(env="cartpole", method=method, seed=3, preset="study", overrides={**TINY, **over}, threads=1)
 
 
-@pytest.fixture(scope="module", params=["casrl", "pets"])
+@pytest.fixture(scope="module", params=["casrl", "pets", "casrl+evidence_gate"])
 def adapted(request):
-    """A method after pre-training and adaptation, with its evaluation plans."""
-    spec = _spec(request.param, **{"eval.lockstep": True})
+    """A method after pre-training and adaptation, with its evaluation plans (the gate weighs each cell's own context)."""
+    method_name, _, gate = request.param.partition("+")
+    spec = _spec(method_name, **{"eval.lockstep": True}, **({"anp.evidence_gate": True} if gate else {}))
     cfg = resolve_config(spec)
     cls = method_class(spec.method)
     method = cls(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)

@@ -36,6 +36,11 @@ class CASRL(ModelBasedMethod):
                 "planner.learned_propagation=ensemble_mean is not defined for casrl: its learned particles carry "
                 "their own latent z, so each would need every member's pass; use member_mean or sampled"
             )
+        if cfg.anp.evidence_gate and not cls.pretrains:
+            raise ValueError(
+                f"anp.evidence_gate compares h's residuals on the episode with those on T_pre, and {cls.name} has no "
+                "pre-training; leave the gate off"
+            )
 
     def __init__(self, cfg: Config, task: TaskSpec, device: torch.device, seed: int) -> None:
         super().__init__(cfg, task, device, seed)
@@ -44,6 +49,7 @@ class CASRL(ModelBasedMethod):
         self.g_opt = torch.optim.Adam(self.g.parameters(), lr=ac.lr)
         self.replay = EpisodicReplay(ac.replay_episodes)
         self.g_ready = False
+        self._r_pre: torch.Tensor | None = None  # anp.evidence_gate's reference, derived from h and T_pre on demand
 
     # ---- g's data -----------------------------------------------------------------
     @torch.no_grad()
@@ -111,6 +117,51 @@ class CASRL(ModelBasedMethod):
             nll, kl = info["nll"], info["kl"]
         self.g_ready = True
         return {"g_nll": nll, "g_kl": kl}
+
+    # ---- anp.evidence_gate ----------------------------------------------------------
+    def residual_ref(self) -> torch.Tensor:
+        """h's mean squared residual on T_pre (in units of h's delta std), the gate's "h is right" level.
+
+        It is derived from h and the pre-training data, both frozen during adaptation (a refit
+        clears it), so it is recomputed after a resume rather than checkpointed.
+        """
+        if self._r_pre is None:
+            eps = self.pretrain_data.episodes
+            if not eps:
+                raise ValueError("anp.evidence_gate needs the pre-training data")
+            y = torch.cat([self.g_xy(e.obs, e.act, e.next_obs)[1] for e in eps])
+            self._r_pre = y.pow(2).mean()
+        return self._r_pre
+
+    def evidence_weight(self, y_ctx: torch.Tensor | None) -> torch.Tensor:
+        """The gate's w = max(0, 1 - r_pre / r_ctx) for one context's residual targets (1 without any).
+
+        A shrinkage of g's correction towards zero: where h's residuals on this episode are at
+        their T_pre level, h is right here and g's extrapolated residual only adds error (the
+        audits found g worse than h at the nominal cell); where h's residuals are k times that
+        level, g keeps 1 - 1/k of its correction.  It has no tuned constant.
+        """
+        if y_ctx is None or y_ctx.shape[0] == 0:
+            return torch.ones(())
+        r_ctx = y_ctx.pow(2).mean().clamp_min(torch.finfo(torch.float32).tiny)
+        return (1.0 - self.residual_ref() / r_ctx).clamp_min(0.0)
+
+    def causal_evidence_weights(self, y: torch.Tensor, n: int) -> torch.Tensor:
+        """:meth:`evidence_weight` for every transition t of an episode with the causal context [t-n, t)."""
+        row = torch.cat([y.new_zeros(1), y.pow(2).mean(1).double().cumsum(0)])
+        t = torch.arange(y.shape[0])
+        lo = (t - n).clamp_min(0)
+        count = (t - lo).double()
+        r_ctx = ((row[t] - row[lo]) / count.clamp_min(1)).clamp_min(torch.finfo(torch.float32).tiny)
+        w = (1.0 - self.residual_ref().double() / r_ctx).clamp_min(0.0)
+        return torch.where(count > 0, w, torch.ones_like(w)).float()
+
+    def gate_now(self) -> torch.Tensor | None:
+        """The gate's weight for the current context, or None when the gate is off."""
+        if not self.cfg.anp.evidence_gate:
+            return None
+        recent = self.context_xy(self.cfg.planner.context_size)
+        return self.evidence_weight(None if recent is None else recent[1])
 
     # ---- planning -----------------------------------------------------------------
     def reset_context(self) -> None:
@@ -185,9 +236,12 @@ class CASRL(ModelBasedMethod):
         pc = self.cfg.planner
         noise = self.cfg.anp.sample_noise and pc.learned_propagation == "sampled"
         std = self.h.out_norm.std
+        gate = self.gate_now()
         view = self.planning_view()
-        # without noise only g's mean residual is used: the decoder returns it in raw units (no sigma head)
-        decode, src = self.latents(ctx, self.dev_gen, out_scale=None if noise else std)
+        # without noise only g's mean residual is used: the decoder returns it in raw units (no sigma head);
+        # the evidence gate scales that mean, so it folds into the same output scale
+        scale = std if gate is None else std * gate.to(std)
+        decode, src = self.latents(ctx, self.dev_gen, out_scale=None if noise else scale)
         z_rows: dict[int, torch.Tensor] = {}
 
         def rows_z(m: int) -> torch.Tensor:
@@ -201,6 +255,8 @@ class CASRL(ModelBasedMethod):
         def add_residual(nxt: torch.Tensor, resid: torch.Tensor, sigma: torch.Tensor | None, m: int) -> torch.Tensor:
             resid = resid.view(E, m, -1)
             if noise:
+                if gate is not None:  # the gate scales g's mean, not its noise
+                    resid = resid * gate.to(resid)
                 resid = resid + sigma.view(E, m, -1) * self.noise_like(resid, per)
                 nxt[:, :m].add_(resid * std)  # add_ on the view: `+=` would copy it back onto itself
             else:
@@ -248,10 +304,11 @@ class CASRL(ModelBasedMethod):
         E, per, B = layout.members, layout.learned_per, len(cells)
         pc = self.cfg.planner
         dtype = self.planner.compute_dtype
-        decs, zbs = [], []
+        decs, zbs, gates = [], [], []
         for cell in cells:
             with self.as_cell(cell):
                 ctx = self.context()
+                gates.append(self.gate_now())
             dec, zb = self.latents(ctx, cell.generator, out_scale=self.h.out_norm.std)
             if dec.generic:
                 raise AssertionError("a lockstep cell's context is one unmasked set")
@@ -262,6 +319,14 @@ class CASRL(ModelBasedMethod):
         zb_all = torch.stack(zbs, 1)  # (E, B, 1 or max pop, per, hidden)
         view = self.planning_view()
         head, empty = decs[0], decs[0].ctx.empty  # the decoder's weights are the same in every cell's
+        # the evidence gate differs by cell: one weight per cell block of the learned rows
+        cell_w = None if gates[0] is None else torch.stack(gates).to(self.device, dtype)[None, :, None, None]
+
+        def add_gated(nxt: torch.Tensor, resid: torch.Tensor, m: int) -> None:
+            if cell_w is None:
+                nxt[:, :m].add_(resid.view(E, m, -1))
+            else:
+                nxt[:, :m].add_((resid.view(E, B, m // B, -1) * cell_w).view(E, m, -1))
         z_rows: dict[int, torch.Tensor] = {}
 
         def rows_zb(m: int) -> torch.Tensor:
@@ -283,7 +348,7 @@ class CASRL(ModelBasedMethod):
                 nxt = both.clone()
             xd = self.g_input(xn[:, :m].reshape(E * m, -1)).to(dtype)
             resid, _ = head.head(attend(xd, E), xd, zb=rows_zb(m))
-            nxt[:, :m].add_(resid.view(E, m, -1))
+            add_gated(nxt, resid, m)
             return nxt
 
         def first(obs0: torch.Tensor, act0: torch.Tensor, lay, with_prior: bool) -> torch.Tensor:
@@ -293,7 +358,7 @@ class CASRL(ModelBasedMethod):
             xd = self.g_input(x0).to(dtype)
             fan = lambda t: t[None, :, None].expand(E, lay.pop, per, t.shape[-1]).reshape(E * m, -1)  # noqa: E731
             resid, _ = head.head(fan(attend(xd, 1)), fan(xd), zb=rows_zb(m))
-            nxt[:, :m].add_(resid.view(E, m, -1))
+            add_gated(nxt, resid, m)
             return nxt
 
         return JointStep(step, first if pc.first_step_once else None)
@@ -330,6 +395,7 @@ class CASRL(ModelBasedMethod):
         computed again against the new h before g's updates.
         """
         info = self.fit_h_on(self.pretrain_data.episodes + self.replay.episodes)
+        self._r_pre = None  # the gate's reference belongs to the h it was computed for
         for e in self.replay.episodes:
             self._cache_xy(e)
         return info
@@ -355,7 +421,11 @@ class CASRL(ModelBasedMethod):
         if not self.g_ready:
             return {}
         safe, unsafe = self.h_prediction_errors(episode)
-        return {"prior_mse_safe": safe, "prior_mse_unsafe": unsafe}
+        out = {"prior_mse_safe": safe, "prior_mse_unsafe": unsafe}
+        if self.cfg.anp.evidence_gate:  # how much of g the gate let through, over the episode's causal contexts
+            _, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+            out["evidence_w"] = float(self.causal_evidence_weights(y, max(1, self.cfg.planner.context_size)).mean())
+        return out
 
     @torch.no_grad()
     def prediction_errors(self, episode: Episode) -> tuple[float, float]:
@@ -370,7 +440,10 @@ class CASRL(ModelBasedMethod):
         xs = x.to(self.device)
         ctx = self.g.encode(xs[None].expand(T, -1, -1), y.to(self.device)[None].expand(T, -1, -1), mask.to(self.device))
         mean, _ = self.g.decode(ctx, xs[:, None], ctx.prior_mu[:, None])
-        pred = self.h_mean_next(episode.obs, episode.act) + mean[:, 0].float() * self.h.out_norm.std
+        resid = mean[:, 0].float()
+        if self.cfg.anp.evidence_gate:  # score the model the planner rolls out: g's mean as gated by the same context
+            resid = resid * self.causal_evidence_weights(y, n)[:, None].to(resid)
+        pred = self.h_mean_next(episode.obs, episode.act) + resid * self.h.out_norm.std
         return masked_mse(pred.cpu(), episode.next_obs, episode.unsafe)
 
 
