@@ -1,12 +1,12 @@
 # The method probe (docs/probes.md), batch 8: CASRL with H1 (the candidate default), the base of batch 8, against
-# the oracle at three fresh seeds (18-20), 6 adaptive episodes, the 3 cells at l = c_m = 0.6 with p_m in {0.2, 0.6, 1.0}.
+# the oracle at five fresh seeds (18-22), 6 adaptive episodes, the 3 cells at l = c_m = 0.6 with p_m in {0.2, 0.6, 1.0}.
 name: probe-b8-cartpole-replay-pretrain
 env: cartpole
 methods:
   - name: casrl
     overrides: {anp.replay_pretrain: true}   # H1
   - name: oracle
-seeds: [18, 19, 20]   # batch 8: none of batches 1-7 used them
+seeds: [18, 19, 20, 21, 22]   # batch 8: none of batches 1-7 used them
 preset: study
 overrides:
   adapt_episodes: 6
