@@ -27,7 +27,7 @@ import torch
 from casrl import RunSpec
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
-from planning import cpu_flags  # the same ISA flags as the planning bench
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 
 VARIANTS = {
     "default": {},

@@ -24,7 +24,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from planning import cpu_flags
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 
 #: (members, rows per member, in, out): the reference's hidden layer at 4,000 and 2,000 rows,
 #: the study's at 80 and 400, and the reference's narrow first layer (state + action in)

@@ -59,7 +59,7 @@ from casrl.config import parse_set
 from casrl.registry import make_env, method_class
 from casrl.run import build_schedule, resolve_config
 from casrl.sinks import JsonlSink
-from planning import cpu_flags  # the same ISA flags as the planning bench
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 
 #: the run loop's module (the package's ``casrl.run`` attribute is the function of that name)
 run_module = importlib.import_module("casrl.run")

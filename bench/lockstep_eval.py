@@ -46,7 +46,7 @@ from casrl.config import parse_set
 from casrl.device import set_threads
 from casrl.registry import disturbance_space, make_env, make_task, method_class
 from casrl.run import _seed, resolve_config
-from planning import cpu_flags  # the same ISA flags as the planning bench
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 
 
 def build(method: str, overrides: dict[str, Any], checkpoint: Path | None) -> tuple[Any, Any]:

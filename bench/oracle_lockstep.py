@@ -49,7 +49,7 @@ from casrl import RunSpec, run  # noqa: E402
 from casrl.checkpoint import MemoryCheckpointStore  # noqa: E402
 from casrl.config import parse_set  # noqa: E402
 from casrl.sinks import ListSink  # noqa: E402
-from planning import cpu_flags  # noqa: E402  (the same ISA flags as the planning bench)
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 from service.results.significance import paired  # noqa: E402
 
 FEASIBLE_MIN = 100.0

@@ -34,7 +34,7 @@ from casrl.config import PLANNER_PRESETS
 from casrl.envs.cartpole_swingup import CartPoleSwingUpEnv, CartPoleTask, rk4_step
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
-from planning import cpu_flags  # the same ISA flags as the planning bench
+from casrl.device import cpu_flags  # the ISA flags every bench prints
 
 
 def oracle_episode(overrides: dict[str, object], params: dict[str, float], seed: int) -> dict[str, float]:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from casrl import RunSpec
-from casrl.device import select_device
+from casrl.device import cpu_flags, select_device
 from casrl.models.anp import PlanningDecoder
 from casrl.models.ensemble import PlanningEnsemble
 from casrl.registry import make_env, make_task, method_class
@@ -168,16 +168,6 @@ def bench(
         "achieved_gflops": round(flops / (ms / 1000) / 1e9, 1) if flops else None,
         "breakdown_ms": breakdown, "aten_ops_per_step": ops,
     }
-
-
-def cpu_flags() -> list[str]:
-    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
-    except OSError:
-        return []
-    return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
 
 
 def main() -> None:

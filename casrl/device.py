@@ -23,3 +23,36 @@ def select_device(name: str = "cpu") -> torch.device:
 def set_threads(n: int | None) -> None:
     if n is not None:
         torch.set_num_threads(n)
+
+
+def cpu_flags() -> list[str]:
+    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated; AVX2 + FMA)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
+    except OSError:
+        return []
+    return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
+
+
+def host_info() -> dict[str, object]:
+    """What decides a run's float results besides its configuration: the CPU kind and the library versions.
+
+    The math kernels round differently on AVX2 and AVX-512 hosts, so the same seed and
+    configuration give the same bits only on the same kind of host; a record that says
+    which host ran it tells a real reproducibility bug from a change of machine.
+    """
+    import platform
+
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "")
+    except OSError:
+        pass
+    return {
+        "cpu": model or platform.processor() or platform.machine(),
+        "cpu_flags": cpu_flags(),
+        "torch": torch.__version__,
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_initialized() else None,
+    }
