@@ -71,6 +71,14 @@ class JobOut(JobBrief):
     traceback: str | None
     summary: dict[str, Any] | None
     run_spec: dict[str, Any]
+    superseded_rows: int = Field(
+        0, ge=0, description="metric rows a diverged replay moved out of the record into the archive (see record_mended)"
+    )
+    record_mended: bool = Field(
+        False,
+        description="a retry's replay computed other values than the stored rows (another kind of host), so the rows "
+        "from that episode on were replaced by the retry's and archived; the job's events hold a job.record_diverged",
+    )
     checkpoint_uri: str | None = None
     waiting_for: str | None = Field(
         None, description="for a queued job that no live worker serves: e.g. 'waiting for a cuda worker'"
@@ -82,7 +90,8 @@ class JobOut(JobBrief):
         waiting = None
         if served is not None and job.status == "queued" and logical_queue(job.queue) not in served:
             waiting = waiting_for(logical_queue(job.queue), str((job.run_spec or {}).get("device", "cpu")))
-        return cls(**_cols(job, cls), checkpoint_uri=checkpoint_uri, waiting_for=waiting)
+        mended = int(getattr(job, "superseded_rows", 0) or 0) > 0
+        return cls(**_cols(job, cls), checkpoint_uri=checkpoint_uri, waiting_for=waiting, record_mended=mended)
 
 
 def brief(job: Job) -> JobBrief:
@@ -93,7 +102,7 @@ def _cols(obj: Any, model: type[BaseModel]) -> dict[str, Any]:
     return {name: getattr(obj, name) for name in model.model_fields if hasattr(obj, name) and name not in _DERIVED}
 
 
-_DERIVED = {"checkpoint_uri", "waiting_for"}
+_DERIVED = {"checkpoint_uri", "waiting_for", "record_mended"}
 
 
 class MethodProgress(BaseModel):

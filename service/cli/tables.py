@@ -62,6 +62,8 @@ def jobs_table(jobs: list[dict[str, Any]]) -> Table:
         if j["status"] == "running" and j.get("current_phase"):
             # stored rows count what any attempt wrote; a job restarted without a checkpoint replays them
             episodes += f" (last {j['current_phase']} {j.get('current_episode') or 0})"  # 0-based, as stored
+        if j.get("record_mended"):  # a retry's replay diverged: its rows replaced the stored ones from there on
+            episodes += f" (mended, {j.get('superseded_rows', 0)} rows archived)"
         table.add_row(j["id"], j["env"], j["method"], str(j["seed"]), job_state(j), str(j["attempt"]), episodes,
                       (j.get("heartbeat_at") or "")[11:19], (j.get("error") or "")[:60])
     return table

@@ -210,8 +210,20 @@ def finish(
     final.update(stored_summary(session, job_id))
     if planned is not None:
         final["episodes"] = len(planned)
+    final.update(mended_summary(session, job_id))
     return _end(session, job_id, attempt, "finished", summary=final, error=None, traceback=None,
                 episodes_done=len(stored))
+
+
+def mended_summary(session: Session, job_id: str) -> dict[str, Any]:
+    """``record_mended`` and ``superseded_rows`` for a job whose record a diverged replay mended, else nothing.
+
+    Left out for every other job, so their summaries keep the shape they always had; an
+    export's ``jobs.json`` carries the summary, so it says so even to a reader that
+    ignores the archive files.
+    """
+    n = int(session.scalar(select(Job.superseded_rows).where(Job.id == job_id)) or 0)
+    return {"record_mended": True, "superseded_rows": n} if n else {}
 
 
 def fail(session: Session, job_id: str, attempt: int, error: str, tb: str | None) -> Job | None:

@@ -8,6 +8,12 @@ Metric rows are keyed by ``(job, phase, episode, cell, name)``: a resumed run re
 the episode that was in flight when its worker died, and the unique key turns that
 replay into a no-op.  ``cell`` is ``''`` (never NULL) for records without a grid cell,
 because NULLs are distinct in a unique index on both databases.
+
+A replay that computes other values (a retry on a host whose math kernels round
+differently) does not leave the job's record joined from two runs: the stored rows from
+the first differing episode on move to ``superseded_metrics`` / ``superseded_episodes``
+(``service.core.mending``), so the live tables hold one run's history and no stored
+value is ever lost.
 """
 
 from __future__ import annotations
@@ -105,6 +111,8 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     traceback: Mapped[str | None] = mapped_column(Text, nullable=True)
     summary: Mapped[dict[str, Any] | None] = mapped_column(JSONType, nullable=True)
+    #: metric rows of this job moved to ``superseded_metrics``, recounted at every mend (migration 0005)
+    superseded_rows: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class StoreIdentity(Base):
@@ -130,6 +138,8 @@ class Episode(Base):
     cell: Mapped[str] = mapped_column(String(64), default="")
     params: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    #: the execution that wrote the row (NULL: written unfenced, imported, adopted, or older)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
 
 class Metric(Base):
@@ -147,6 +157,55 @@ class Metric(Base):
     name: Mapped[str] = mapped_column(String(64))
     #: NULL for a non-finite value (SQLite cannot store NaN; JSON cannot carry it)
     value: Mapped[float | None] = mapped_column(Float, nullable=True)
+    #: the execution that wrote the row (NULL: written unfenced, imported, adopted, or older)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
+
+
+class SupersededEpisode(Base):
+    """An episode row a diverged replay replaced: kept, never lost (``service.core.mending``).
+
+    ``mend_id`` names the one mend that moved it (unique across stores, so an import of
+    another store's archive never collides with this store's own); ``attempt`` is the
+    execution that wrote the row, ``superseded_by`` the one whose rows replaced it.
+    """
+
+    __tablename__ = "superseded_episodes"
+    __table_args__ = (
+        UniqueConstraint("job_id", "mend_id", "phase", "episode", "cell", name="uq_superseded_episodes_key"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    mend_id: Mapped[str] = mapped_column(String(32))
+    phase: Mapped[str] = mapped_column(String(16))
+    episode: Mapped[int] = mapped_column(Integer)
+    cell: Mapped[str] = mapped_column(String(64), default="")
+    params: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
+    created_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    superseded_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    superseded_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class SupersededMetric(Base):
+    """A metric row a diverged replay replaced, with the attempt that wrote it (see ``SupersededEpisode``)."""
+
+    __tablename__ = "superseded_metrics"
+    __table_args__ = (
+        UniqueConstraint("job_id", "mend_id", "phase", "episode", "cell", "name", name="uq_superseded_metrics_key"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    mend_id: Mapped[str] = mapped_column(String(32))
+    phase: Mapped[str] = mapped_column(String(16))
+    episode: Mapped[int] = mapped_column(Integer)
+    cell: Mapped[str] = mapped_column(String(64), default="")
+    name: Mapped[str] = mapped_column(String(64))
+    value: Mapped[float | None] = mapped_column(Float, nullable=True)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    superseded_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    superseded_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class Event(Base):

@@ -6,8 +6,12 @@ SQLite and PostgreSQL alike.  The metric rows, the episode row, the job's progre
 the event announcing them commit together, so a reader never sees one without the other.
 
 With ``attempt`` the batch is fenced (``service.core.fencing``): a stale execution's
-rows are refused.  ``jobs.episodes_done`` is recounted from the stored episode rows in
-the same transaction, so it never lags what is stored.
+rows are refused.  A fenced batch is also compared with the rows it replays: if a
+replayed value differs (a retry on another kind of host took another trajectory), the
+stored rows from the first differing episode on are archived and the batch's rows take
+their place (``service.core.mending``), so the record stays one run's history.  Each
+row carries the attempt that wrote it.  ``jobs.episodes_done`` is recounted from the
+stored episode rows in the same transaction, so it never lags what is stored.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from sqlalchemy.orm import Session
 from casrl.run import PHASES
 from service.core.events import append_event
 from service.core.fencing import fence
+from service.core.mending import mend_if_diverged
 from service.core.models import Episode, Job, Metric
 from service.core.types import finite_or_none
 
@@ -70,7 +75,8 @@ def write_records(
 ) -> int:
     """Inserts what is new in ``records``; returns the number of new metric rows.
 
-    ``attempt``: refuse the batch (``Superseded``) unless it is the job's current execution.
+    ``attempt``: refuse the batch (``Superseded``) unless it is the job's current execution,
+    and mend the record if the batch's replayed rows differ from the stored ones.
     """
     for rec in records:
         validate_record(rec)
@@ -83,6 +89,7 @@ def write_records(
             "episode": int(rec["episode"]),
             "cell": _cell(rec),
             "params": {k: finite_or_none(v) for k, v in (rec.get("params") or {}).items()},
+            "attempt": attempt,
         }
         for rec in records
     ]
@@ -94,17 +101,18 @@ def write_records(
             "cell": _cell(rec),
             "name": str(name),
             "value": finite_or_none(value),
+            "attempt": attempt,
         }
         for rec in records
         for name, value in rec["metrics"].items()
     ]
+    mended = mend_if_diverged(session, experiment_id, job_id, metric_rows, attempt) if attempt is not None else None
     new_episodes = _insert_ignore(session, Episode.__table__, episode_rows, ["job_id", "phase", "episode", "cell"])
     new_metrics = _insert_ignore(
         session, Metric.__table__, metric_rows, ["job_id", "phase", "episode", "cell", "name"]
     )
-    if new_episodes:
-        done = session.scalar(select(func.count()).select_from(Episode).where(Episode.job_id == job_id))
-        session.execute(update(Job).where(Job.id == job_id).values(episodes_done=int(done or 0)))
+    if new_episodes or mended is not None:  # a mend may have archived more episodes than the batch brings back
+        recount_episodes(session, job_id)
     if new_episodes or new_metrics:
         append_event(
             session,
@@ -125,6 +133,13 @@ def write_records(
             job_id=job_id,
         )
     return new_metrics
+
+
+def recount_episodes(session: Session, job_id: str) -> int:
+    """``jobs.episodes_done`` from the stored episode rows, so it never lags (or outlives) them; returns it."""
+    done = int(session.scalar(select(func.count()).select_from(Episode).where(Episode.job_id == job_id)) or 0)
+    session.execute(update(Job).where(Job.id == job_id).values(episodes_done=done))
+    return done
 
 
 def stored_episode_keys(session: Session, job_id: str) -> set[EpisodeKey]:

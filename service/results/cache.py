@@ -14,6 +14,14 @@ Correctness rests on two properties of the store:
 * Rows are first-write-wins (``ON CONFLICT DO NOTHING``), and a replayed batch's event
   may repeat rows that already exist; applying events first-write-wins in ``seq``
   order reproduces the table exactly.
+* The one exception is a mend (``service.core.mending``): a retry whose replay diverged
+  moves the job's rows from the divergence point on to the archive.  Its
+  ``job.record_diverged`` event commits in the same transaction as, and just before,
+  the ``metrics`` event of the batch that replaces them.  Applying it drops the job's
+  values from that point on (schedule order) from every loaded column, so the
+  following ``metrics`` events fill them with the retry's values.  A column loaded from
+  a table that already held the retry's rows loses them at that event and gets them
+  back from the same later events, so the result is still the table.
 
 The cache is per process (each API worker has its own); a miss only costs time.
 """
@@ -29,8 +37,10 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from casrl.run import PHASES
 from service.core import queries
 from service.core.events import events_after
+from service.core.mending import DIVERGED_EVENT
 
 Key = tuple[str, str]  # (phase, metric name)
 
@@ -91,6 +101,28 @@ class Column:
         self._keys.update(row_keys(job, episode, cell).tolist())
         self.size = end
 
+    def drop_job(self, job: int, from_episode: int = 0) -> int:
+        """Removes ``job``'s rows with ``episode >= from_episode`` (a mend superseded them); returns how many.
+
+        The kept rows go into fresh arrays: a snapshot taken earlier goes on reading the
+        old ones, which never change under it.
+        """
+        n = self.size
+        gone = (self.job[:n] == job) & (self.episode[:n] >= from_episode)
+        dropped = int(gone.sum())
+        if not dropped:
+            return 0
+        self._keys.difference_update(row_keys(self.job[:n][gone], self.episode[:n][gone], self.cell[:n][gone]).tolist())
+        keep = ~gone
+        for name in ("job", "episode", "cell", "value"):
+            old = getattr(self, name)
+            new = np.empty(len(old), dtype=old.dtype)
+            kept = old[:n][keep]
+            new[: len(kept)] = kept
+            setattr(self, name, new)
+        self.size = n - dropped
+        return dropped
+
     def snapshot(self) -> ColumnView:
         """Arrays up to the current size; positions below it never change, so no copy."""
         n = self.size
@@ -148,6 +180,17 @@ class ExperimentFrame:
             )
         self.columns[key] = col
 
+    def _drop_superseded(self, job_id: str, payload: dict[str, Any]) -> None:
+        """A ``job.record_diverged`` event: the job's values from its divergence point on are no longer the record."""
+        rank, episode = PHASES.index(payload["phase"]), int(payload["episode"])
+        job = self.job_code(job_id)
+        for (phase, _name), col in self.columns.items():
+            at = PHASES.index(phase) if phase in PHASES else -1
+            if at > rank:
+                col.drop_job(job)
+            elif at == rank:
+                col.drop_job(job, episode)
+
     def _apply(self, session: Session, upto: int) -> None:
         after = self.seq
         while after < upto:
@@ -155,7 +198,9 @@ class ExperimentFrame:
             if not events:
                 break
             for ev in events:
-                if ev.kind == "metrics" and ev.job_id:
+                if ev.kind == DIVERGED_EVENT and ev.job_id:
+                    self._drop_superseded(ev.job_id, ev.payload or {})
+                elif ev.kind == "metrics" and ev.job_id:
                     job = self.job_code(ev.job_id)
                     for rec in (ev.payload or {}).get("records", []):
                         metrics = rec.get("metrics") or {}

@@ -14,6 +14,12 @@ that diff well in git:
     episodes.csv      every episode's context parameters (job_id, phase, episode, cell, params)
     checkpoints/      optional (--checkpoints): the newest checkpoint of every unfinished
                       job, so another machine resumes it instead of starting over
+    superseded_metrics.csv, superseded_episodes.csv
+                      only when a diverged replay mended a job's record
+                      (service.core.mending): the rows it moved to the archive, with
+                      the mend, the attempt that wrote them and the one that replaced
+                      them.  Their presence says the record was mended (manifest
+                      version 2); an export without them is version 1, as before
 
 An import loads that folder into any store (SQLite or PostgreSQL) in one transaction,
 idempotently: experiment and job rows keep their ids (job ids are digests of the
@@ -58,7 +64,7 @@ from typing import Any
 from zlib import error as zlib_error
 
 import yaml
-from sqlalchemy import Table, insert, select, update
+from sqlalchemy import Table, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from casrl.checkpoint import CorruptCheckpoint, decode_state, unseal
@@ -69,12 +75,15 @@ from service.core.checkpoints import CHECKPOINT_NAME, checkpoint_file
 from service.core.contract import resolved_config, run_key
 from service.core.db import Database
 from service.core.events import append_event, append_events
-from service.core.models import Episode, Experiment, Job, Metric
+from service.core.mending import Kept, mend_if_diverged, recount_superseded
+from service.core.models import Episode, Experiment, Job, Metric, SupersededEpisode, SupersededMetric
+from service.core.records import recount_episodes
 from service.core.types import utcnow
 from service.results import exports
 
 FORMAT = "casrl-experiment-export"
-VERSION = 1
+#: the newest manifest version this service reads; it writes 1 unless the export holds an archive (2)
+VERSION = 2
 MANIFEST = "experiment.json"
 EPISODE_COLUMNS = ("job_id", "phase", "episode", "cell", "params")
 _CHUNK = 1000
@@ -85,6 +94,14 @@ JOB_FIELDS = (
     "error", "traceback", "summary", "created_at", "started_at", "finished_at",
 )
 _TIMES = ("created_at", "started_at", "finished_at")
+#: the archive of rows a mend replaced (service.core.mending), one file per table
+SUPERSEDED_METRIC_COLUMNS = (
+    "job_id", "mend_id", "superseded_at", "superseded_by", "attempt", "phase", "episode", "cell", "name", "value",
+)
+SUPERSEDED_EPISODE_COLUMNS = (
+    "job_id", "mend_id", "superseded_at", "superseded_by", "attempt", "phase", "episode", "cell", "params", "created_at",
+)
+SUPERSEDED_METRICS, SUPERSEDED_EPISODES = "superseded_metrics.csv", "superseded_episodes.csv"
 
 
 class ExportError(ValueError):
@@ -99,7 +116,7 @@ class ArchiveTooLarge(ExportError):
 
 #: every file an export may list in its manifest (relative to its folder)
 _EXPORT_FILE = re.compile(
-    r"^(spec\.yaml|jobs\.json|metrics\.csv|episodes\.csv|checkpoints/[A-Za-z0-9][A-Za-z0-9_.-]{0,127}/ckpt-[0-9]{6,}\.pt)$"
+    r"^(spec\.yaml|jobs\.json|metrics\.csv|episodes\.csv|superseded_metrics\.csv|superseded_episodes\.csv|checkpoints/[A-Za-z0-9][A-Za-z0-9_.-]{0,127}/ckpt-[0-9]{6,}\.pt)$"
 )
 #: the files every export holds
 _REQUIRED = ("spec.yaml", "jobs.json", "metrics.csv", "episodes.csv")
@@ -197,6 +214,65 @@ def _episode_chunks(db: Database, job_ids: list[str]) -> Iterator[bytes]:
         yield buf.getvalue().encode()
 
 
+def _csv_chunks(header: tuple[str, ...], batches: Iterator[list[tuple[Any, ...]]]) -> Iterator[bytes]:
+    """CSV with ``header``, one encoded chunk per batch of rows (floats as ``repr``: exact on the way back)."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    for rows in batches:
+        writer.writerows(rows)
+        yield buf.getvalue().encode()
+        buf.seek(0)
+        buf.truncate()
+    if buf.tell():
+        yield buf.getvalue().encode()
+
+
+def _superseded_batches(db: Database, model: Any, columns: tuple[str, ...], job_ids: list[str]) -> Iterator[list[tuple[Any, ...]]]:
+    """The archive rows of ``model`` job by job, mend by mend (oldest first), in key order; times as ISO text."""
+    keys = [c for c in ("phase", "episode", "cell", "name") if c in columns]
+    with db.read() as session:
+        for job_id in job_ids:
+            stmt = (
+                select(*(getattr(model, c) for c in columns))
+                .where(model.job_id == job_id)
+                .order_by(model.superseded_at, model.mend_id, *(getattr(model, c) for c in keys))
+            )
+            rows = []
+            for row in session.execute(stmt):
+                item = dict(zip(columns, row))
+                item["superseded_at"], item["cell"] = _iso(item["superseded_at"]), item["cell"] or ""
+                if "params" in item:
+                    item["params"] = json.dumps(item["params"] or {}, sort_keys=True)
+                    item["created_at"] = _iso(item["created_at"])
+                rows.append(tuple(item[c] for c in columns))
+            yield rows
+
+
+def _archived_rows(db: Database, experiment_id: str) -> int:
+    """How many archive rows (metrics and episodes) the experiment's jobs have: an export writes the archive files only then."""
+    with db.read() as session:
+        return sum(
+            int(session.scalar(select(func.count()).select_from(model).join(Job, Job.id == model.job_id)
+                               .where(Job.experiment_id == experiment_id)) or 0)
+            for model in (SupersededMetric, SupersededEpisode)
+        )
+
+
+def _export_superseded(db: Database, out: Path, experiment_id: str, job_ids: list[str], files: dict[str, dict[str, Any]]) -> bool:
+    """The archive files when the experiment has mended records (files replaced), none otherwise; returns which."""
+    targets = ((SUPERSEDED_METRICS, SupersededMetric, SUPERSEDED_METRIC_COLUMNS),
+               (SUPERSEDED_EPISODES, SupersededEpisode, SUPERSEDED_EPISODE_COLUMNS))
+    if not _archived_rows(db, experiment_id):
+        for name, _model, _cols in targets:
+            (out / name).unlink(missing_ok=True)  # from an earlier export of this folder (a job since removed)
+        return False
+    for name, model, cols in targets:
+        sha, rows = _stream_to(out / name, _csv_chunks(cols, _superseded_batches(db, model, cols, job_ids)))
+        files[name] = {"sha256": sha, "rows": rows}
+    return True
+
+
 def _checkpoint_store(job: Job, artifacts: ArtifactStore) -> Any:
     from service.core.checkpoints import FsspecCheckpointStore
 
@@ -249,6 +325,7 @@ def export_experiment(
     files["metrics.csv"] = {"sha256": sha, "rows": rows}
     sha, rows = _stream_to(out / "episodes.csv", _episode_chunks(db, [j.id for j in jobs]))
     files["episodes.csv"] = {"sha256": sha, "rows": rows}
+    mended = _export_superseded(db, out, experiment_id, [j.id for j in jobs], files)
     saved: list[str] = []
     ckpt_root = out / "checkpoints"
     if checkpoints:
@@ -270,18 +347,23 @@ def export_experiment(
                 stale.unlink()
     elif ckpt_root.exists():
         shutil.rmtree(ckpt_root)
+    counts = {
+        "jobs": len(entries),
+        "by_status": {s: sum(e["status"] == s for e in entries) for s in sorted({e["status"] for e in entries})},
+        "metric_rows": files["metrics.csv"]["rows"],
+        "episode_rows": files["episodes.csv"]["rows"],
+        "checkpoints": len(saved),
+    }
+    if mended:
+        counts["superseded_metric_rows"] = files[SUPERSEDED_METRICS]["rows"]
+        counts["superseded_episode_rows"] = files[SUPERSEDED_EPISODES]["rows"]
     manifest = {
         "format": FORMAT,
-        "version": VERSION,
+        # 1 reads as before; 2 only for an export with an archive, which a reader of 1 would refuse anyway
+        "version": 2 if mended else 1,
         "exported_at": utcnow().isoformat(),
         "experiment": experiment,
-        "counts": {
-            "jobs": len(entries),
-            "by_status": {s: sum(e["status"] == s for e in entries) for s in sorted({e["status"] for e in entries})},
-            "metric_rows": files["metrics.csv"]["rows"],
-            "episode_rows": files["episodes.csv"]["rows"],
-            "checkpoints": len(saved),
-        },
+        "counts": counts,
         "files": files,
     }
     _atomic_write(out / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
@@ -526,6 +608,10 @@ class ImportResult:
     episode_rows_added: int = 0
     checkpoints_added: int = 0
     checkpoints_refused: list[str] = field(default_factory=list)
+    #: archive rows (service.core.mending) added: metric rows, episode rows
+    superseded_rows_added: int = 0
+    #: existing jobs whose record was taken from the export: the store's rows from the first difference on archived
+    records_mended: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
@@ -615,8 +701,13 @@ def import_export(db: Database, root: Path, artifacts: ArtifactStore | None = No
             result.notes.append("the experiment's spec was updated to the export's")
         elif existing.spec_hash != e["spec_hash"]:
             result.notes.append("the store holds jobs the export lacks: the store's spec was kept")
+        followers = _records_to_follow(session, exp_data, stored)  # before the job states change
         _import_jobs(session, exp_id, exp_data, stored, result)
+        _import_superseded(session, exp_data, jobs_by_id, result)  # first: what it holds is never archived twice
+        _follow_export(session, exp_id, exp_data, followers, result)
         _import_rows(session, exp_id, exp_data, jobs_by_id, fresh=existing is None, result=result)
+        for job_id in result.records_mended:
+            recount_episodes(session, job_id)
     if artifacts is not None:
         for rel in sorted(exp_data.manifest.get("files", {})):
             parts = rel.split("/")
@@ -710,6 +801,126 @@ def _import_rows(
         for start in range(0, len(items), 200):
             records = [{"phase": p, "episode": e, "cell": c or None, "metrics": m} for (p, e, c), m in items[start : start + 200]]
             append_event(session, exp_id, "metrics", {"records": records, "new_rows": sum(len(r["metrics"]) for r in records), "imported": True}, job_id=job_id)
+
+
+def _archive_row(row: dict[str, str], jobs_by_id: dict[str, dict[str, Any]], name: str) -> dict[str, Any]:
+    """One archive row of the export as the store keeps it; ExportError for a row of no job of the export."""
+    if row["job_id"] not in jobs_by_id or row["phase"] not in PHASES:
+        raise ExportError(f"{name}: row for an unknown job or phase: {row}")
+    if not re.fullmatch(r"[0-9a-f]{1,32}", row["mend_id"] or ""):
+        raise ExportError(f"{name}: mend_id {row['mend_id'][:40]!r} is not a mend id")
+    superseded_at = _parse_time(row["superseded_at"])
+    if superseded_at is None:
+        raise ExportError(f"{name}: a row without superseded_at: {row}")
+    return {
+        "job_id": row["job_id"], "mend_id": row["mend_id"], "superseded_at": superseded_at,
+        "superseded_by": int(row["superseded_by"]) if row["superseded_by"] else None,
+        "attempt": int(row["attempt"]) if row["attempt"] else None,
+        "phase": row["phase"], "episode": int(row["episode"]), "cell": row["cell"],
+    }
+
+
+def _import_superseded(session: Session, exp_data: Export, jobs_by_id: dict[str, dict[str, Any]], result: ImportResult) -> None:
+    """The export's archive of mended records, if it has one (older exports do not), first-write-wins on the mend's keys.
+
+    Each job that gets archive rows has ``superseded_rows`` recounted from its archive.
+    """
+    files = exp_data.manifest.get("files", {})
+    touched: set[str] = set()
+    for name, model, columns, extra in (
+        (SUPERSEDED_METRICS, SupersededMetric, SUPERSEDED_METRIC_COLUMNS, ("name",)),
+        (SUPERSEDED_EPISODES, SupersededEpisode, SUPERSEDED_EPISODE_COLUMNS, ()),
+    ):
+        if name not in files:
+            continue
+        keys = ["job_id", "mend_id", "phase", "episode", "cell", *extra]
+        batch: list[dict[str, Any]] = []
+        for row in _csv_rows(exp_data.root / name, columns):
+            item = _archive_row(row, jobs_by_id, name)
+            if model is SupersededMetric:
+                item.update(name=row["name"], value=_value(row["value"]))
+            else:
+                item.update(params=json.loads(row["params"] or "{}"), created_at=_parse_time(row["created_at"]))
+            batch.append(item)
+            if len(batch) >= _CHUNK:
+                result.superseded_rows_added += len(_insert_ignore(session, model.__table__, batch, keys))
+                touched.update(r["job_id"] for r in batch)
+                batch.clear()
+        result.superseded_rows_added += len(_insert_ignore(session, model.__table__, batch, keys))
+        touched.update(r["job_id"] for r in batch)
+    for job_id in sorted(touched):
+        recount_superseded(session, job_id)
+
+
+def _export_mends(exp_data: Export) -> dict[str, set[str]]:
+    """Per job, the mend ids in the export's archive (none for an export without one)."""
+    out: dict[str, set[str]] = defaultdict(set)
+    if SUPERSEDED_METRICS in exp_data.manifest.get("files", {}):
+        for row in _csv_rows(exp_data.root / SUPERSEDED_METRICS, SUPERSEDED_METRIC_COLUMNS):
+            out[row["job_id"]].add(row["mend_id"])
+    return out
+
+
+def _records_to_follow(session: Session, exp_data: Export, stored: dict[str, Job]) -> set[str]:
+    """The existing jobs whose record the store takes from the export instead of keeping its own rows first.
+
+    Two cases: the export finished a job the store has not (the job takes the export's
+    finished state, so its rows must be the ones that summary was computed from); and
+    the export's archive holds a mend of the job this store has not seen (the source
+    replaced rows this store still holds), unless the job runs here now: its execution
+    writes its own trajectory.  Every other job keeps first-write-wins.
+    """
+    finished = {j["id"] for j in exp_data.jobs if j["status"] == "finished"}
+    follow = {jid for jid, job in stored.items() if job.status != "finished" and jid in finished}
+    mends = {jid: ids for jid, ids in _export_mends(exp_data).items() if jid in stored and stored[jid].status != "running"}
+    if mends:
+        seen = set(session.execute(
+            select(SupersededMetric.job_id, SupersededMetric.mend_id).where(SupersededMetric.job_id.in_(sorted(mends))).distinct()
+        ).all())
+        follow |= {jid for jid, ids in mends.items() if any((jid, m) not in seen for m in ids)}
+    return follow
+
+
+def _export_metric_rows(exp_data: Export, job_ids: set[str]) -> dict[str, list[dict[str, Any]]]:
+    """The export's metric rows of ``job_ids`` as ``records.write_records`` builds them (one pass over the file)."""
+    out: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for row in _csv_rows(exp_data.root / "metrics.csv", exports.COLUMNS):
+        if row["job_id"] in job_ids and row["phase"] in PHASES:
+            out[row["job_id"]].append({"phase": row["phase"], "episode": int(row["episode"]), "cell": row["cell"],
+                                       "name": row["name"], "value": _value(row["value"])})
+    return out
+
+
+def _archived(session: Session, job_id: str) -> Kept:
+    """What the job's archive holds already (metric values, and episode keys), so a mend never copies it twice."""
+    metrics = session.execute(select(SupersededMetric.phase, SupersededMetric.episode, SupersededMetric.cell,
+                                     SupersededMetric.name, SupersededMetric.value).where(SupersededMetric.job_id == job_id))
+    episodes = session.execute(select(SupersededEpisode.phase, SupersededEpisode.episode, SupersededEpisode.cell)
+                               .where(SupersededEpisode.job_id == job_id))
+    return frozenset([(p, int(e), c or "", n, v) for p, e, c, n, v in metrics]
+                     + [(p, int(e), c or "", None, None) for p, e, c in episodes])
+
+
+def _follow_export(session: Session, exp_id: str, exp_data: Export, followers: set[str], result: ImportResult) -> None:
+    """Mends each follower's record to the export's, as a diverged replay would (``service.core.mending``).
+
+    The store's rows from the first value that differs from the export's on move to the
+    archive (those the imported archive holds already are not copied again), a
+    ``job.record_diverged`` event with reason ``imported`` says so, and the export's rows
+    then go in as new rows.
+    """
+    if not followers:
+        return
+    rows = _export_metric_rows(exp_data, followers)
+    attempts = {j["id"]: int(j.get("attempt") or 1) for j in exp_data.jobs}
+    for job_id in sorted(followers):
+        mend = mend_if_diverged(session, exp_id, job_id, rows.get(job_id, []), attempts[job_id],
+                                kept=_archived(session, job_id), reason="imported")
+        if mend is not None:
+            d = mend.divergence
+            result.records_mended.append(job_id)
+            result.notes.append(f"job {job_id}: this store's rows differed from the export's from {d.phase} {d.episode} on; "
+                                f"the export's record was taken and {mend.metric_rows} of this store's metric rows moved to the archive")
 
 
 __all__ = [

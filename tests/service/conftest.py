@@ -25,7 +25,7 @@ from service.core.db import Database, make_engine, migrate
 
 REDIS_BASE = os.environ.get("CASRL_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 PG_BASE = os.environ.get("CASRL_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-TABLES = ("events", "metrics", "episodes", "jobs", "experiments")
+TABLES = ("events", "superseded_metrics", "superseded_episodes", "metrics", "episodes", "jobs", "experiments")
 
 
 
