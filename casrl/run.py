@@ -21,7 +21,7 @@ import torch
 from casrl.buffer import Episode
 from casrl.checkpoint import CheckpointStore, encode_state, load_latest
 from casrl.config import Config, build_config
-from casrl.device import select_device, set_threads
+from casrl.device import host_info, select_device, set_threads
 from casrl.methods.base import Method
 from casrl.planning.cem import PlanningStopped
 from casrl.planning.mpc import stop_check, throttled
@@ -349,6 +349,9 @@ def run(
         # flat values: the service stores a run's non-per-phase summary keys on the job row
         "pretrain_cache_key": cache["key"] if cache else None,
         "pretrain_cache_hit": cache["hit"] if cache else None,
+        # the host that ran this call (the episodes from resumed_from on): float results repeat
+        # bit for bit only on the same kind of host, so a record says which kind made it
+        **{f"host_{k}": " ".join(v) if isinstance(v, list) else v for k, v in host_info().items()},
         **{
             phase: {"episodes": len(rows), "return": mean(rows, "return"), "violation_rate": mean(rows, "violation_rate")}
             for phase, rows in summary.items()

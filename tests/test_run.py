@@ -7,9 +7,11 @@ import sys
 import time
 
 import pytest
+import torch
 
 from casrl import RunSpec, RunStopped, run
 from casrl.checkpoint import DirectoryCheckpointStore, MemoryCheckpointStore
+from casrl.device import cpu_flags
 from casrl.sinks import METRIC_NAMES, ListSink
 from resume_helpers import assert_same_numbers
 
@@ -59,6 +61,9 @@ def test_smoke_run_emits_every_metric_in_every_phase(full_run):
     assert all("g_nll" in r["metrics"] for r in adapt)  # g learns after every adaptive episode
     assert sorted(store.blobs) == list(range(1, 10))  # a checkpoint after every episode
     assert summary["eval"]["episodes"] == 4
+    # the summary names the kind of host that ran it, as flat values a job row keeps
+    assert summary["host_cpu_flags"] == " ".join(cpu_flags()) and summary["host_torch"] == torch.__version__
+    assert all(not isinstance(v, (dict, list)) for k, v in summary.items() if k.startswith("host_"))
 
 
 def test_casrl_reports_its_prior_alone_beside_h_plus_g_once_g_is_trained(full_run):

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from casrl.device import cpu_flags
 from service.core import queries
 from service.core.db import Database
 from service.core.queue import JobQueue
@@ -40,6 +41,7 @@ def test_the_second_variant_starts_from_the_first_ones_pretraining(tmp_path: Pat
     a, b = first.summary, second.summary
     assert a["pretrain_cache_hit"] is False and b["pretrain_cache_hit"] is True
     assert b["pretrain_cache_key"] == a["pretrain_cache_key"]  # the row says which entry it started from
+    assert a["host_cpu_flags"] == " ".join(cpu_flags())  # and which kind of host finished it
     assert (Path(settings.resolved_artifact_url) / "pretrain" / f"{a['pretrain_cache_key']}.pt").is_file()
     # switched off, a job pre-trains itself though an entry for it exists, and its row says so
     jobs = _run_experiment(settings, ["casrl-no-prioritized"], CASRL_PRETRAIN_CACHE="0")
