@@ -12,18 +12,9 @@ import torch
 from casrl import RunSpec
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import build_schedule, resolve_config, run_episode
+from tiny_study import TINY_STUDY
 
-TINY = {
-    "env.episode_steps": 12,
-    "pretrain.random_episodes": 1,
-    "pretrain.mpc_episodes": 1,
-    "pretrain.constrained_mpc_episodes": 0,
-    "adapt_episodes": 2,
-    "cem.population": 24, "cem.elites": 4,
-    "ensemble.hidden": [32, 32], "ensemble.epochs": 5, "ensemble.max_grad_steps": 100,
-    "anp.hidden": [32, 32], "anp.updates_per_episode": 5, "anp.pretrain_updates": 5, "anp.min_total_updates": 0,
-    "anp.evidence_gate": True,
-}
+TINY = {**TINY_STUDY, "anp.evidence_gate": True}
 
 
 @pytest.fixture(scope="module")

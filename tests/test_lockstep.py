@@ -22,19 +22,9 @@ from casrl.registry import make_env, make_task, method_class
 from casrl.run import _seed, build_schedule, resolve_config, run_episode, run_lockstep
 from casrl.sinks import ListSink
 from resume_helpers import assert_same_numbers
+from tiny_study import TINY_STUDY
 
-TINY = {
-    "env.episode_steps": 12,
-    "pretrain.random_episodes": 1,
-    "pretrain.mpc_episodes": 1,
-    "pretrain.constrained_mpc_episodes": 0,
-    "adapt_episodes": 2,
-    "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 2},
-    # the study planner's structure (iCEM, member-mean rollouts, common random numbers) at a small size
-    "cem.population": 24, "cem.elites": 4,
-    "ensemble.hidden": [32, 32], "ensemble.epochs": 5, "ensemble.max_grad_steps": 100,
-    "anp.hidden": [32, 32], "anp.updates_per_episode": 5, "anp.pretrain_updates": 5, "anp.min_total_updates": 0,
-}
+TINY = {**TINY_STUDY, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 2}}
 
 
 def _spec(method: str = "casrl", **over) -> RunSpec:

@@ -161,51 +161,47 @@ class Metric(Base):
     attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
 
-class SupersededEpisode(Base):
-    """An episode row a diverged replay replaced: kept, never lost (``service.core.mending``).
+class _ArchivedRow:
+    """The columns every archived row carries: where it stood in the record, and who wrote and replaced it.
 
     ``mend_id`` names the one mend that moved it (unique across stores, so an import of
     another store's archive never collides with this store's own); ``attempt`` is the
     execution that wrote the row, ``superseded_by`` the one whose rows replaced it.
     """
 
-    __tablename__ = "superseded_episodes"
-    __table_args__ = (
-        UniqueConstraint("job_id", "mend_id", "phase", "episode", "cell", name="uq_superseded_episodes_key"),
-    )
-
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
     mend_id: Mapped[str] = mapped_column(String(32))
     phase: Mapped[str] = mapped_column(String(16))
     episode: Mapped[int] = mapped_column(Integer)
     cell: Mapped[str] = mapped_column(String(64), default="")
-    params: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
-    created_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
     superseded_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
     superseded_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
-class SupersededMetric(Base):
-    """A metric row a diverged replay replaced, with the attempt that wrote it (see ``SupersededEpisode``)."""
+class SupersededEpisode(_ArchivedRow, Base):
+    """An episode row a diverged replay replaced: kept, never lost (``service.core.mending``)."""
+
+    __tablename__ = "superseded_episodes"
+    __table_args__ = (
+        UniqueConstraint("job_id", "mend_id", "phase", "episode", "cell", name="uq_superseded_episodes_key"),
+    )
+
+    params: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
+    created_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class SupersededMetric(_ArchivedRow, Base):
+    """A metric row a diverged replay replaced, with the attempt that wrote it (see ``_ArchivedRow``)."""
 
     __tablename__ = "superseded_metrics"
     __table_args__ = (
         UniqueConstraint("job_id", "mend_id", "phase", "episode", "cell", "name", name="uq_superseded_metrics_key"),
     )
 
-    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
-    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
-    mend_id: Mapped[str] = mapped_column(String(32))
-    phase: Mapped[str] = mapped_column(String(16))
-    episode: Mapped[int] = mapped_column(Integer)
-    cell: Mapped[str] = mapped_column(String(64), default="")
     name: Mapped[str] = mapped_column(String(64))
     value: Mapped[float | None] = mapped_column(Float, nullable=True)
-    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    superseded_by: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    superseded_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class Event(Base):
