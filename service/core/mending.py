@@ -156,45 +156,41 @@ def _insert_chunks(session: Session, model: Any, rows: list[dict[str, Any]]) -> 
 Kept = frozenset[tuple[str, int, str, str | None, float | None]]
 
 
-def _move_metrics(
-    session: Session, job_id: str, d: Divergence, mend_id: str, attempt: int, now: Any, kept: Kept
+#: per live table: its archive, the columns a row carries besides its key, and the part of ``Kept``'s tuple they fill
+_ARCHIVES: dict[Any, tuple[Any, tuple[str, ...], tuple[str, ...]]] = {
+    Metric: (SupersededMetric, ("name", "value"), ("name", "value")),
+    Episode: (SupersededEpisode, ("params", "created_at"), ()),
+}
+
+
+def _move(
+    session: Session, live: Any, job_id: str, d: Divergence, mend_id: str, attempt: int, now: Any, kept: Kept
 ) -> list[int | None]:
-    """Deletes the job's metric rows from ``d`` on and archives exactly the rows deleted; returns their writers.
+    """Deletes the job's rows of ``live`` from ``d`` on and archives exactly the rows deleted; returns their writers.
 
     DELETE ... RETURNING first, then the insert of what it returned: a row that commits
-    between two statements can never be deleted without being archived.  A row whose
-    very value the archive already holds (``kept``) is not archived twice.
+    between two statements can never be deleted without being archived.  A row the
+    archive already holds (``kept``: for a metric its very value, for an episode its key)
+    is not archived twice.
     """
+    archive, extra, kept_by = _ARCHIVES[live]
+    cols = ("phase", "episode", "cell", *extra, "attempt")
     gone = session.execute(
-        delete(Metric)
-        .where(Metric.job_id == job_id, from_position(Metric.__table__, d.phase, d.episode))
-        .returning(Metric.phase, Metric.episode, Metric.cell, Metric.name, Metric.value, Metric.attempt)
+        delete(live)
+        .where(live.job_id == job_id, from_position(live.__table__, d.phase, d.episode))
+        .returning(*(getattr(live, c) for c in cols))
     ).all()
-    _insert_chunks(session, SupersededMetric, [
-        {"job_id": job_id, "mend_id": mend_id, "phase": p, "episode": int(e), "cell": c or "", "name": n, "value": v,
-         "attempt": a, "superseded_by": attempt, "superseded_at": now}
-        for p, e, c, n, v, a in gone
-        if (p, int(e), c or "", n, v) not in kept
-    ])
-    return [row[5] for row in gone]
-
-
-def _move_episodes(
-    session: Session, job_id: str, d: Divergence, mend_id: str, attempt: int, now: Any, kept: Kept
-) -> list[int | None]:
-    """As ``_move_metrics``, for the episode rows (their context parameters and when they were written)."""
-    gone = session.execute(
-        delete(Episode)
-        .where(Episode.job_id == job_id, from_position(Episode.__table__, d.phase, d.episode))
-        .returning(Episode.phase, Episode.episode, Episode.cell, Episode.params, Episode.created_at, Episode.attempt)
-    ).all()
-    _insert_chunks(session, SupersededEpisode, [
-        {"job_id": job_id, "mend_id": mend_id, "phase": p, "episode": int(e), "cell": c or "", "params": params or {},
-         "created_at": created, "attempt": a, "superseded_by": attempt, "superseded_at": now}
-        for p, e, c, params, created, a in gone
-        if (p, int(e), c or "", None, None) not in kept
-    ])
-    return [row[5] for row in gone]
+    rows = []
+    for values in gone:
+        row = dict(zip(cols, values))
+        row.update(episode=int(row["episode"]), cell=row["cell"] or "")
+        if "params" in row:
+            row["params"] = row["params"] or {}
+        key = (row["phase"], row["episode"], row["cell"], *(row[c] for c in kept_by))
+        if (*key, None, None)[:5] not in kept:
+            rows.append({"job_id": job_id, "mend_id": mend_id, **row, "superseded_by": attempt, "superseded_at": now})
+    _insert_chunks(session, archive, rows)
+    return [values[-1] for values in gone]
 
 
 def recount_superseded(session: Session, job_id: str) -> int:
@@ -207,12 +203,12 @@ def recount_superseded(session: Session, job_id: str) -> int:
 def archive_from(session: Session, job_id: str, divergence: Divergence, attempt: int, kept: Kept = frozenset()) -> Mend:
     """Moves every stored row of the job from ``divergence`` on (schedule order) to the archive.
 
-    ``kept``: rows the archive holds already (see ``_move_metrics``); they leave the
+    ``kept``: rows the archive holds already (see ``_move``); they leave the
     record without a second copy.
     """
     mend_id, now = uuid.uuid4().hex, utcnow()
-    metric_writers = _move_metrics(session, job_id, divergence, mend_id, attempt, now, kept)
-    episode_writers = _move_episodes(session, job_id, divergence, mend_id, attempt, now, kept)
+    metric_writers = _move(session, Metric, job_id, divergence, mend_id, attempt, now, kept)
+    episode_writers = _move(session, Episode, job_id, divergence, mend_id, attempt, now, kept)
     recount_superseded(session, job_id)
     replaced = tuple(sorted(set(metric_writers) | set(episode_writers), key=lambda a: (a is None, a or 0)))
     return Mend(mend_id, divergence, attempt, len(metric_writers), len(episode_writers), replaced)
