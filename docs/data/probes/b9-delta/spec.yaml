@@ -1,0 +1,34 @@
+name: probe-b9-cartpole-delta
+env: cartpole
+methods:
+- name: casrl
+  overrides:
+    anp.replay_pretrain: true
+    planner.delta: 0.2
+- name: oracle
+  overrides: {}
+seeds:
+- 23
+- 24
+- 25
+- 26
+- 27
+episodes: null
+preset: study
+overrides:
+  adapt_episodes: 6
+grid:
+  mode: grid
+  size:
+    l: 1
+    p_m: 3
+    c_m: 1
+  axes: null
+  episodes_per_cell: 1
+  sample_episodes: null
+resources:
+  device: cpu
+  threads: 1
+  queue: null
+  timeout_s: null
+priority: low
