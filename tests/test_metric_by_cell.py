@@ -1,4 +1,4 @@
-"""``bench/metric_by_cell.py`` on a committed probe export: the numbers batch 8's diagnostics quote.
+"""``bench/metric_by_cell.py`` and ``bench/episode_agreement.py`` on committed probe exports: the numbers the batches quote.
 
 Each seed weighs the same: the line's mean is the mean of the per-seed means, which this
 test recomputes from ``metrics.csv`` itself.
@@ -7,6 +7,7 @@ test recomputes from ``metrics.csv`` itself.
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -39,3 +40,15 @@ def test_the_mean_is_over_seeds_and_each_cell_apart() -> None:
 
 def test_a_metric_that_the_export_lacks_says_so() -> None:
     assert _lines("no_such_metric") == ["no_such_metric: no finite values"]
+
+
+def test_episode_agreement_reads_each_episode_against_the_oracles_same_episode() -> None:
+    """Batch 12's H1 arm, 3 episodes per cell: seed 28 fails all three at the light pole, seed 29 wins one."""
+    export = ROOT / "docs" / "data" / "probes" / "b12-replay-pretrain"
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "episode_agreement.py"), str(export)],
+                         check=True, capture_output=True, text=True).stdout.splitlines()
+    assert "cell 0-0-0 seed 28: 0.01 0.01 0.01  0/3 succeed  (agree)" in out
+    assert any(ln.startswith("cell 0-0-0 seed 29: ") and ln.endswith("1/3 succeed") for ln in out)
+    summary = json.loads(out[-1])["cells"]
+    assert set(summary) == {"0-0-0", "0-1-0"}  # p_m = 1.0 is infeasible: the oracle is below 100 there
+    assert summary["0-0-0"]["episodes"] == 15 and summary["0-0-0"]["seeds"] == 5
