@@ -1,0 +1,33 @@
+name: probe-b11-cartpole-replay-pretrain-3eps
+env: cartpole
+methods:
+- name: casrl
+  overrides:
+    anp.replay_pretrain: true
+- name: oracle
+  overrides: {}
+seeds:
+- 18
+- 19
+- 20
+- 21
+- 22
+episodes: null
+preset: study
+overrides:
+  adapt_episodes: 6
+grid:
+  mode: grid
+  size:
+    l: 1
+    p_m: 3
+    c_m: 1
+  axes: null
+  episodes_per_cell: 3
+  sample_episodes: null
+resources:
+  device: cpu
+  threads: 1
+  queue: null
+  timeout_s: null
+priority: low
