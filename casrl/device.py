@@ -25,13 +25,18 @@ def set_threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
-def cpu_flags() -> list[str]:
-    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated; AVX2 + FMA)."""
+def _cpuinfo(key: str) -> str:
+    """The first ``key : value`` line's value in /proc/cpuinfo ("" where there is none, or no such file)."""
     try:
         with open("/proc/cpuinfo") as fh:
-            flags = next((ln.split(":", 1)[1].split() for ln in fh if ln.startswith("flags")), [])
+            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith(key)), "")
     except OSError:
-        return []
+        return ""
+
+
+def cpu_flags() -> list[str]:
+    """The ISA flags that decide which kernels run (AMX = fast bf16; AVX-512 alone = bf16 emulated; AVX2 + FMA)."""
+    flags = _cpuinfo("flags").split()
     return sorted(f for f in set(flags) if f.startswith(("amx", "avx512_bf16", "avx512f", "avx2", "fma")))
 
 
@@ -44,14 +49,8 @@ def host_info() -> dict[str, object]:
     """
     import platform
 
-    model = ""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), "")
-    except OSError:
-        pass
     return {
-        "cpu": model or platform.processor() or platform.machine(),
+        "cpu": _cpuinfo("model name") or platform.processor() or platform.machine(),
         "cpu_flags": cpu_flags(),
         "torch": torch.__version__,
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_initialized() else None,

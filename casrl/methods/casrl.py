@@ -143,8 +143,12 @@ class CASRL(ModelBasedMethod):
         """
         if y_ctx is None or y_ctx.shape[0] == 0:
             return torch.ones(())
-        r_ctx = y_ctx.pow(2).mean().clamp_min(torch.finfo(torch.float32).tiny)
-        return (1.0 - self.residual_ref() / r_ctx).clamp_min(0.0)
+        return self._shrink(y_ctx.pow(2).mean())
+
+    def _shrink(self, r_ctx: torch.Tensor) -> torch.Tensor:
+        """w = max(0, 1 - r_pre / r_ctx) in ``r_ctx``'s dtype: the one formula both gate paths use."""
+        r_ctx = r_ctx.clamp_min(torch.finfo(torch.float32).tiny)
+        return (1.0 - self.residual_ref().to(r_ctx.dtype) / r_ctx).clamp_min(0.0)
 
     def causal_evidence_weights(self, y: torch.Tensor, n: int) -> torch.Tensor:
         """:meth:`evidence_weight` for every transition t of an episode with the causal context [t-n, t)."""
@@ -152,8 +156,7 @@ class CASRL(ModelBasedMethod):
         t = torch.arange(y.shape[0])
         lo = (t - n).clamp_min(0)
         count = (t - lo).double()
-        r_ctx = ((row[t] - row[lo]) / count.clamp_min(1)).clamp_min(torch.finfo(torch.float32).tiny)
-        w = (1.0 - self.residual_ref().double() / r_ctx).clamp_min(0.0)
+        w = self._shrink((row[t] - row[lo]) / count.clamp_min(1))
         return torch.where(count > 0, w, torch.ones_like(w)).float()
 
     def gate_now(self) -> torch.Tensor | None:
