@@ -15,7 +15,7 @@ methods:
     overrides: {anp.replay_pretrain: true}   # H1, adopted in batch 3 of the probes
   - name: pets
   - name: oracle
-seeds: 5
+seeds: [2, 3, 4, 0, 1]   # seeds 0-4; 2-4 first, since 0 and 1 repeat the budget curve (jobs run seed by seed)
 preset: study
 overrides:
   adapt_episodes: 100
