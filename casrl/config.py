@@ -34,7 +34,7 @@ class EnvConfig(Section):
 
 
 class EnsembleConfig(Section):
-    added_later = frozenset({"input_std_floor", "delta_std_floor", "refit_in_adapt"})
+    added_later = frozenset({"input_std_floor", "delta_std_floor", "refit_in_adapt", "holdout_split"})
 
     members: int = Field(5, ge=1, le=100)
     hidden: list[int] = Field(default_factory=lambda: [200, 200, 200])
@@ -44,6 +44,13 @@ class EnsembleConfig(Section):
     max_grad_steps: int | None = Field(2000, ge=1, description="cap on gradient steps per fit")
     batch_size: int = Field(256, ge=1)
     holdout: float = Field(0.1, ge=0, lt=1)
+    holdout_split: Literal["redrawn", "fixed"] = Field(
+        "redrawn", description="how h's holdout is chosen at each fit: 'redrawn' draws a new random split per fit "
+        "(the recorded behaviour; h's weights carry over between fits, so most of a later fit's holdout was trained "
+        "on in the previous one and early stopping reads a contaminated score); 'fixed' gives every transition one "
+        "label for the whole run, from a hash of its input row, so a held-out transition is never trained on "
+        "(docs/deviations.md)"
+    )
     patience: int | None = Field(
         None, ge=1, description="early stopping: epochs without a better holdout NLL before stopping (None = off); "
         "the best weights are kept"

@@ -305,7 +305,8 @@ class ModelBasedMethod(ContextRecorder, Method):
         y = (nxt - obs).to(self.device)
         ec = self.cfg.ensemble
         rep = self.h.fit(
-            x, y, self.h_opt, ec.epochs, ec.batch_size, ec.holdout, self.generator, ec.max_grad_steps, ec.patience
+            x, y, self.h_opt, ec.epochs, ec.batch_size, ec.holdout, self.generator, ec.max_grad_steps, ec.patience,
+            fixed_split=ec.holdout_split == "fixed",
         )
         self.h_trained = True
         out = {"h_train_nll": rep.train_nll, "h_holdout_nll": rep.holdout_nll, "h_holdout_mse": rep.holdout_mse,

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from casrl.models.holdout import stable_holdout
 from casrl.models.normalizer import Normalizer
 
 _FUSED_ACT = {"relu": "relu", "silu": "swish", "none": "none"}
@@ -153,16 +154,24 @@ class GaussianEnsemble(nn.Module):
         generator: torch.Generator | None = None,
         max_grad_steps: int | None = None,
         patience: int | None = None,
+        fixed_split: bool = False,
     ) -> FitReport:
         """Bootstrapped Gaussian-NLL training on all data so far.
 
         Normalisers are refitted on the training split each call (the data grows), and
-        a held-out split reports generalisation, which tests and logs use.
+        a held-out split reports generalisation, which tests, logs and early stopping use.
+        The weights carry over between calls, so only a ``fixed_split`` (one label per
+        transition for the whole run) keeps the holdout unseen by every earlier fit.
         """
         n = inputs.shape[0]
-        perm = torch.randperm(n, generator=generator)
-        n_hold = int(n * holdout_ratio) if n >= 20 else 0
-        hold, train = perm[:n_hold], perm[n_hold:]
+        if fixed_split:
+            held = stable_holdout(inputs, holdout_ratio) if n >= 20 else torch.zeros(n, dtype=torch.bool)
+            hold, train = held.nonzero().squeeze(1), (~held).nonzero().squeeze(1)
+            n_hold = int(hold.numel())
+        else:
+            perm = torch.randperm(n, generator=generator)
+            n_hold = int(n * holdout_ratio) if n >= 20 else 0
+            hold, train = perm[:n_hold], perm[n_hold:]
         x_tr, y_tr = inputs[train], targets[train]
         self.in_norm.fit(x_tr)
         self.out_norm.fit(y_tr)
