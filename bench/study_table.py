@@ -2,7 +2,7 @@
 
     python bench/study_table.py docs/data/casrl-v2 [--method casrl] [--base-method pets]
                                 [--windows 1-20 21-40] [--alpha 0.05] [--max-eval-violation 0.02]
-                                [--max-adapt-violation 0.05]
+                                [--max-adapt-violation 0.05] [--pool OTHER_EXPORT ...]
 
 The folder is imported into a throwaway SQLite store (or, given an experiment id and
 ``--database-url``, read where it is), and everything is computed with the service's
@@ -19,6 +19,11 @@ own definitions: per seed, the mean over its feasible episodes of return / oracl
   transitions, ``prior_mse_safe - mse_safe`` (> 0: g corrects h), over each window of
   adaptive episodes (1-based, inclusive).
 
+``--pool`` adds the finished seeds of other exports of the same configuration (every
+method's run spec equal apart from its seed, which is checked; no seed twice). A study
+whose last seeds repeat an earlier experiment's jobs is read that way, and the table says
+which experiment each seed came from.
+
 The last line is JSON.  The casrl-v2 study's rule (``docs/probes.md``) is this table.
 """
 
@@ -28,6 +33,7 @@ import argparse
 import json
 import sys
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +64,70 @@ def open_study(ref: str, database_url: str | None, scratch: Path) -> tuple[Datab
         return db, str(read_manifest(path)["experiment"]["id"])
     db = Database.from_url(database_url or Settings().resolved_database_url)
     return db, ref
+
+
+STATS = ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate")
+
+
+@dataclass
+class Study:
+    """What the table reads of one experiment (or of several pooled): per method, each statistic by seed."""
+
+    experiment: str
+    stats: dict[str, dict[str, dict[int, float | None]]]
+    windows: dict[str, Any]
+    cells: dict[str, dict[str, float]] | None
+    configs: dict[str, set[str]] = field(default_factory=dict)
+    source: dict[int, str] = field(default_factory=dict)
+
+
+def run_configs(ref: str, methods: list[str]) -> dict[str, set[str]]:
+    """Each method's finished run specs, seed left out, as canonical JSON (an export folder's ``jobs.json``)."""
+    path = Path(ref) / "jobs.json"
+    if not path.exists():
+        return {}
+    out: dict[str, set[str]] = {}
+    for job in json.loads(path.read_text()):
+        if job["method"] in methods and job["status"] == "finished":
+            spec = {k: v for k, v in job["run_spec"].items() if k != "seed"}
+            out.setdefault(job["method"], set()).add(json.dumps(spec, sort_keys=True))
+    return out
+
+
+def read_study(ref: str, database_url: str | None, scratch: Path, methods: list[str],
+               windows: list[tuple[int, int]], with_cells: bool) -> Study:
+    scratch.mkdir(parents=True, exist_ok=True)
+    db, exp = open_study(ref, database_url, scratch)
+    with db.read() as s:
+        stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
+    by = {st.group.method: {name: clean(st.by_seed(name)) for name in STATS} for st in stats}
+    win = adapt_windows(db, exp, methods, windows)
+    cells = eval_cells(db, exp, methods) if with_cells and all(m in by for m in methods) else None
+    db.engine.dispose()
+    return Study(exp, by, win, cells, run_configs(ref, methods))
+
+
+def pooled(a: Study, b: Study, ref_a: str, ref_b: str, methods: list[str]) -> Study:
+    """``a`` with ``b``'s seeds added; refused when a method's configuration differs or a seed is in both."""
+    for m in methods:
+        if a.configs.get(m) and b.configs.get(m) and a.configs[m] != b.configs[m]:
+            raise SystemExit(f"--pool {ref_b}: {m}'s run spec differs from {ref_a}'s apart from the seed:\n"
+                             f"  {sorted(a.configs[m])}\n  {sorted(b.configs[m])}")
+        both = set(a.stats.get(m, {}).get("normalized_return", {})) & set(b.stats.get(m, {}).get("normalized_return", {}))
+        if both:
+            raise SystemExit(f"--pool {ref_b}: seeds {sorted(both)} of {m} are in both exports")
+    stats = {m: {name: {**a.stats.get(m, {}).get(name, {}), **b.stats.get(m, {}).get(name, {})} for name in STATS}
+             for m in set(a.stats) | set(b.stats)}
+    windows: dict[str, Any] = {}
+    for m in list(a.windows) + [m for m in b.windows if m not in a.windows]:
+        wa, wb = a.windows.get(m, {}), b.windows.get(m, {})
+        windows[m] = {w: {k: {**wa.get(w, {}).get(k, {}), **wb.get(w, {}).get(k, {})}
+                          for k in ("normalized_return", "g_gain_safe")}
+                      for w in list(wa) + [w for w in wb if w not in wa]}
+    source = a.source or {seed: a.experiment for m in a.stats for seed in a.stats[m]["normalized_return"]}
+    source = {**source, **{seed: b.experiment for m in b.stats for seed in b.stats[m]["normalized_return"]}}
+    configs = {m: a.configs.get(m, set()) | b.configs.get(m, set()) for m in set(a.configs) | set(b.configs)}
+    return Study(f"{a.experiment}+{b.experiment}", stats, windows, None, configs, source)
 
 
 def windows_of(specs: list[str]) -> list[tuple[int, int]]:
@@ -135,18 +205,24 @@ def main() -> None:
     ap.add_argument("--max-eval-violation", type=float, default=0.02)
     ap.add_argument("--max-adapt-violation", type=float, default=0.05)
     ap.add_argument("--cells", action="store_true", help="also each feasible evaluation cell's mean normalized return")
+    ap.add_argument("--pool", nargs="+", default=[], metavar="EXPORT",
+                    help="also the finished seeds of these export folders (same configuration apart from the seed)")
     args = ap.parse_args()
+    if args.pool and args.cells:
+        raise SystemExit("--cells reads one study: a cell's mean over seeds is not pooled across exports")
+    methods = [args.method, args.base_method]
     with tempfile.TemporaryDirectory() as scratch:
-        db, exp = open_study(args.study, args.database_url, Path(scratch))
-        with db.read() as s:
-            stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
-        by = {st.group.method: st for st in stats}
-        missing = [m for m in (args.method, args.base_method) if m not in by]
-        windows = adapt_windows(db, exp, [args.method, args.base_method], windows_of(args.windows))
-        cells = eval_cells(db, exp, [args.method, args.base_method]) if args.cells and not missing else None
-        db.engine.dispose()
+        study = read_study(args.study, args.database_url, Path(scratch) / "0", methods, windows_of(args.windows), args.cells)
+        for i, other in enumerate(args.pool, 1):
+            study = pooled(study, read_study(other, None, Path(scratch) / str(i), methods, windows_of(args.windows), False),
+                           args.study, other, methods)
+    exp, by, windows, cells = study.experiment, study.stats, study.windows, study.cells
+    missing = [m for m in methods if m not in by]
     out: dict[str, Any] = {"experiment": exp, "method": args.method, "base_method": args.base_method}
-    print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {sorted(st.seeds)}" for m, st in by.items()))
+    print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {sorted(st['normalized_return'])}" for m, st in by.items()))
+    if study.source:
+        print("seeds by experiment: " + ", ".join(f"{seed} {src}" for seed, src in sorted(study.source.items())))
+        out["source"] = study.source
     if missing:
         print(f"no finished jobs of {', '.join(missing)}: no comparison yet")
         out["missing"] = missing
@@ -156,8 +232,8 @@ def main() -> None:
     print(f"\n| statistic | {args.method} | {args.base_method} | {args.method} - {args.base_method}, paired by seed |")
     print("|---|---|---|---|")
     rows = {}
-    for name in ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate"):
-        va, vb = clean(a.by_seed(name)), clean(b.by_seed(name))
+    for name in STATS:
+        va, vb = a[name], b[name]
         test = paired(va, vb).as_dict()
         rows[name] = {args.method: va, args.base_method: vb, "paired": test}
         diff = "-" if test["difference"] is None else (

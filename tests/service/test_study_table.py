@@ -15,6 +15,7 @@ import os
 import subprocess
 import sys
 from collections import defaultdict
+from pathlib import Path
 
 import pytest
 
@@ -23,9 +24,9 @@ from svc_helpers import ROOT
 STUDY = ROOT / "docs" / "data" / "casrl-v2"
 
 
-def table(*args: str) -> tuple[int, dict, str]:
+def table(*args: str, study: Path = STUDY) -> tuple[int, dict, str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "study_table.py"), str(STUDY), *args],
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "study_table.py"), str(study), *args],
                          capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     lines = out.stdout.strip().splitlines()
     return out.returncode, (json.loads(lines[-1]) if out.returncode == 0 and lines else {}), out.stdout + out.stderr
@@ -81,3 +82,26 @@ def test_the_committed_verdict_is_rebuilt() -> None:
     expect = by_hand("casrl", "eval")
     got = {int(k): v for k, v in out["rows"]["normalized_return"]["casrl"].items()}
     assert all(abs(got[s] - expect[s]) < 1e-9 for s in expect) and len(expect) == 5
+
+
+PROBES = ROOT / "docs" / "data" / "probes"
+
+
+def test_pooled_exports_keep_each_seeds_numbers_and_refuse_another_configuration() -> None:
+    """PETS's batch-3 and batch-6 probe arms are one configuration at seeds 3-7 and 8-12."""
+    alone = {}
+    for name in ("b3-pets", "b6-pets"):
+        rc, out, text = table("--method", "pets", "--base-method", "oracle", study=PROBES / name)
+        assert rc == 0, text
+        alone.update(out["rows"]["normalized_return"]["pets"])
+    rc, out, text = table("--method", "pets", "--base-method", "oracle", "--pool", str(PROBES / "b6-pets"),
+                          study=PROBES / "b3-pets")
+    assert rc == 0, text
+    assert out["rows"]["normalized_return"]["pets"] == alone and out["rows"]["normalized_return"]["paired"]["n"] == 10
+    assert sorted({v for v in out["source"].values()}) == sorted(out["experiment"].split("+"))
+    # another budget is another configuration; the same seeds twice are refused
+    rc, _, text = table("--pool", str(ROOT / "docs" / "data" / "casrl-budget"))
+    assert rc != 0 and "differs" in text
+    rc, _, text = table("--method", "pets", "--base-method", "oracle", "--pool", str(PROBES / "b3-pets"),
+                        study=PROBES / "b3-pets")
+    assert rc != 0 and "in both exports" in text
