@@ -34,16 +34,26 @@ class Episode:
 
 
 class EpisodicReplay:
-    """The last ``capacity`` episodes (the authors' code replays the last 100)."""
+    """The last ``capacity`` episodes (the authors' code replays the last 100).
+
+    The first ``pinned`` episodes, if any, are kept for good outside the cap: CASRL's
+    T_pre episodes with ``anp.replay_pretrain_pinned``.
+    """
 
     def __init__(self, capacity: int = 100) -> None:
         self.capacity = capacity
+        self.pinned = 0
         self.episodes: list[Episode] = []
+
+    def pin(self) -> None:
+        """Every episode held now stays, whatever is added later."""
+        self.pinned = len(self.episodes)
 
     def add(self, episode: Episode) -> None:
         self.episodes.append(episode)
-        if len(self.episodes) > self.capacity:
-            del self.episodes[: len(self.episodes) - self.capacity]
+        extra = len(self.episodes) - self.pinned - self.capacity
+        if extra > 0:
+            del self.episodes[self.pinned : self.pinned + extra]
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -58,10 +68,14 @@ class EpisodicReplay:
         )
 
     def state_dict(self) -> dict:
-        return {"capacity": self.capacity, "episodes": [e.to_dict() for e in self.episodes]}
+        out = {"capacity": self.capacity, "episodes": [e.to_dict() for e in self.episodes]}
+        if self.pinned:  # absent in every checkpoint written before pinning existed
+            out["pinned"] = self.pinned
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         self.capacity = state["capacity"]
+        self.pinned = int(state.get("pinned", 0))
         self.episodes = [Episode.from_dict(d) for d in state["episodes"]]
 
 

@@ -71,12 +71,18 @@ class EnsembleConfig(Section):
 
 
 class ANPConfig(Section):
-    added_later = frozenset({"input_clip", "evidence_gate"})
+    added_later = frozenset({"input_clip", "evidence_gate", "replay_pretrain_pinned"})
 
     @model_validator(mode="after")
     def _heads_divide(self) -> ANPConfig:
         if self.det_dim % self.heads or self.latent_dim % self.heads:
             raise ValueError(f"anp.heads ({self.heads}) must divide anp.det_dim ({self.det_dim}) and anp.latent_dim ({self.latent_dim})")
+        return self
+
+    @model_validator(mode="after")
+    def _pinned_needs_replay_pretrain(self) -> ANPConfig:
+        if self.replay_pretrain_pinned and not self.replay_pretrain:
+            raise ValueError("anp.replay_pretrain_pinned keeps T_pre in g's replay, so it needs anp.replay_pretrain: true")
         return self
 
     hidden: list[int] = Field(default_factory=lambda: [128, 128])
@@ -97,6 +103,11 @@ class ANPConfig(Section):
     prioritized: bool = True
     replay_pretrain: bool = Field(
         False, description="the T_pre episodes join g's replay at the start of adaptation (the paper's R starts empty)"
+    )
+    replay_pretrain_pinned: bool = Field(
+        False, description="with replay_pretrain: the T_pre episodes stay in g's replay for the whole run, outside its cap "
+        "(replay_episodes); without it, from adaptive episode replay_episodes - |T_pre| + 1 on, each new episode evicts one "
+        "of them, and none is left after replay_episodes adaptive episodes"
     )
     sample_noise: bool = Field(True, description="sample g's aleatoric noise in rollouts (else use its mean)")
     input_clip: float | None = Field(

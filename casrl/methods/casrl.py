@@ -418,6 +418,8 @@ class CASRL(ModelBasedMethod):
                 # where the early adaptive episodes have no data and g would otherwise extrapolate
                 for e in eps:
                     self.replay.add(e)
+                if self.cfg.anp.replay_pretrain_pinned:
+                    self.replay.pin()
 
     def component_errors(self, episode: Episode) -> dict[str, float]:
         """h alone on the transitions ``prediction_errors`` scores h + g on, once g is trained (before, they are equal)."""
