@@ -3,9 +3,9 @@
     python bench/episode_agreement.py EXPORT_DIR [--method casrl] [--threshold 0.5] [--feasible-min 100]
 
 With several evaluation episodes per cell, each episode is read against the oracle's
-return on the same episode (same seed, same episode index), as the service's
-``normalized_return`` does, and episodes whose oracle return is below ``--feasible-min``
-are left out.  An episode succeeds when its ratio is >= ``--threshold``.  For each cell it
+return on the same episode: the service's own ``normalized_return``, read from the export
+imported into a throwaway store, so episodes whose oracle return is below ``--feasible-min``
+are left out the way every other figure leaves them out.  An episode succeeds when its ratio is >= ``--threshold``.  For each cell it
 prints every seed's ratios and whether its episodes agree (all succeed or all fail), then
 how many seeds agree: when they mostly agree, success is a property of the trained model;
 when they do not, one episode per cell measures the episode's luck as much as the method.
@@ -15,25 +15,42 @@ The last line is JSON.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
+import sys
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.results.cache import MetricCache  # noqa: E402
+from service.results.ceiling import FEASIBLE_MIN  # noqa: E402
+from service.results.jobs import column_rows, read_columns  # noqa: E402
+from study_table import open_study  # noqa: E402
+
+KEY = ("eval", "normalized_return")
+
 
 def ratios(export: Path, method: str, feasible_min: float) -> dict[str, dict[int, list[float]]]:
-    """cell -> seed -> the normalized returns of ``method``'s feasible evaluation episodes, in episode order."""
-    ret: dict[tuple[str, int, int], tuple[str, float]] = {}
-    with open(export / "metrics.csv", newline="") as fh:
-        for r in csv.DictReader(fh):
-            if r["phase"] == "eval" and r["name"] == "return" and r["value"] not in ("", "None"):
-                ret[(r["method"], int(r["seed"]), int(r["episode"]))] = (r["cell"], float(r["value"]))
+    """cell -> seed -> the normalized returns of ``method``'s feasible evaluation episodes, in episode order.
+
+    The ratios are the service's own (``service.results.ceiling``): the export is imported into a
+    throwaway store and read as the API reads it.
+    """
+    with tempfile.TemporaryDirectory() as scratch:
+        db, exp = open_study(str(export), None, Path(scratch))
+        with db.read() as s:
+            jobs, snap = read_columns(s, MetricCache(), exp, [KEY], feasible_min)
+        db.engine.dispose()
+    used = [j for j in jobs if j.method == method]
+    rows, v = column_rows(snap.columns[KEY], snap, used)
     out: dict[str, dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
-    for (m, seed, episode), (cell, value) in sorted(ret.items(), key=lambda kv: kv[0][1:]):
-        oracle = ret.get(("oracle", seed, episode))
-        if m != method or oracle is None or oracle[1] < feasible_min:
-            continue
-        out[cell][seed].append(value / oracle[1])
+    for i in np.lexsort((v.episode, rows)):  # seed by seed, each in episode order
+        if np.isfinite(v.value[i]):
+            out[snap.cell_ids[v.cell[i]]][used[rows[i]].seed].append(float(v.value[i]))
     return out
 
 
@@ -42,7 +59,7 @@ def main() -> None:
     ap.add_argument("export", type=Path, help="a folder written by `casrl export`, with oracle jobs at the same seeds")
     ap.add_argument("--method", default="casrl")
     ap.add_argument("--threshold", type=float, default=0.5, help="an episode succeeds at this share of the oracle's return")
-    ap.add_argument("--feasible-min", type=float, default=100.0, help="episodes whose oracle return is lower are left out")
+    ap.add_argument("--feasible-min", type=float, default=FEASIBLE_MIN, help="episodes whose oracle return is lower are left out")
     args = ap.parse_args()
     table = ratios(args.export, args.method, args.feasible_min)
     print(f"# {args.export.name}: {args.method}, success = normalized return >= {args.threshold}")

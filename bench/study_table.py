@@ -74,6 +74,7 @@ class Study:
     """What the table reads of one experiment (or of several pooled): per method, each statistic by seed."""
 
     experiment: str
+    seeds: dict[str, list[int]]
     stats: dict[str, dict[str, dict[int, float | None]]]
     windows: dict[str, Any]
     cells: dict[str, dict[str, float]] | None
@@ -101,10 +102,19 @@ def read_study(ref: str, database_url: str | None, scratch: Path, methods: list[
     with db.read() as s:
         stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
     by = {st.group.method: {name: clean(st.by_seed(name)) for name in STATS} for st in stats}
+    seeds = {st.group.method: sorted(st.seeds) for st in stats}
     win = adapt_windows(db, exp, methods, windows)
     cells = eval_cells(db, exp, methods) if with_cells and all(m in by for m in methods) else None
     db.engine.dispose()
-    return Study(exp, by, win, cells, run_configs(ref, methods))
+    return Study(exp, seeds, by, win, cells, run_configs(ref, methods))
+
+
+def _union(a: dict[Any, Any], b: dict[Any, Any]) -> dict[Any, Any]:
+    """Nested dicts merged key by key (``a``'s order first); at the leaves, ``{seed: value}`` maps are joined."""
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _union(out[k], v) if isinstance(out.get(k), dict) and isinstance(v, dict) else v
+    return out
 
 
 def pooled(a: Study, b: Study, ref_a: str, ref_b: str, methods: list[str]) -> Study:
@@ -113,21 +123,15 @@ def pooled(a: Study, b: Study, ref_a: str, ref_b: str, methods: list[str]) -> St
         if a.configs.get(m) and b.configs.get(m) and a.configs[m] != b.configs[m]:
             raise SystemExit(f"--pool {ref_b}: {m}'s run spec differs from {ref_a}'s apart from the seed:\n"
                              f"  {sorted(a.configs[m])}\n  {sorted(b.configs[m])}")
-        both = set(a.stats.get(m, {}).get("normalized_return", {})) & set(b.stats.get(m, {}).get("normalized_return", {}))
+        both = set(a.seeds.get(m, [])) & set(b.seeds.get(m, []))
         if both:
             raise SystemExit(f"--pool {ref_b}: seeds {sorted(both)} of {m} are in both exports")
-    stats = {m: {name: {**a.stats.get(m, {}).get(name, {}), **b.stats.get(m, {}).get(name, {})} for name in STATS}
-             for m in set(a.stats) | set(b.stats)}
-    windows: dict[str, Any] = {}
-    for m in list(a.windows) + [m for m in b.windows if m not in a.windows]:
-        wa, wb = a.windows.get(m, {}), b.windows.get(m, {})
-        windows[m] = {w: {k: {**wa.get(w, {}).get(k, {}), **wb.get(w, {}).get(k, {})}
-                          for k in ("normalized_return", "g_gain_safe")}
-                      for w in list(wa) + [w for w in wb if w not in wa]}
-    source = a.source or {seed: a.experiment for m in a.stats for seed in a.stats[m]["normalized_return"]}
-    source = {**source, **{seed: b.experiment for m in b.stats for seed in b.stats[m]["normalized_return"]}}
+    seeds = {m: sorted(a.seeds.get(m, []) + b.seeds.get(m, [])) for m in dict.fromkeys([*a.seeds, *b.seeds])}
+    source = a.source or {seed: a.experiment for ss in a.seeds.values() for seed in ss}
+    source = {**source, **{seed: b.experiment for ss in b.seeds.values() for seed in ss}}
     configs = {m: a.configs.get(m, set()) | b.configs.get(m, set()) for m in set(a.configs) | set(b.configs)}
-    return Study(f"{a.experiment}+{b.experiment}", stats, windows, None, configs, source)
+    return Study(f"{a.experiment}+{b.experiment}", seeds, _union(a.stats, b.stats), _union(a.windows, b.windows), None,
+                 configs, source)
 
 
 def windows_of(specs: list[str]) -> list[tuple[int, int]]:
@@ -219,7 +223,7 @@ def main() -> None:
     exp, by, windows, cells = study.experiment, study.stats, study.windows, study.cells
     missing = [m for m in methods if m not in by]
     out: dict[str, Any] = {"experiment": exp, "method": args.method, "base_method": args.base_method}
-    print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {sorted(st['normalized_return'])}" for m, st in by.items()))
+    print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {ss}" for m, ss in study.seeds.items()))
     if study.source:
         print("seeds by experiment: " + ", ".join(f"{seed} {src}" for seed, src in sorted(study.source.items())))
         out["source"] = study.source
