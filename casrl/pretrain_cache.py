@@ -35,7 +35,7 @@ from casrl.checkpoint import CorruptCheckpoint, decode_state, encode_state
 CACHE_VERSION = 1
 #: the planner settings that do not enter pre-training: its MPC episodes plan without a prior
 #: rollout (so no prior constraint), and with an untrained g there is no context to size
-PLANNER_FIELDS_UNUSED_IN_PRETRAINING = ("prior_constraint", "prior_propagation", "context_size")
+PLANNER_FIELDS_UNUSED_IN_PRETRAINING = ("prior_constraint", "prior_constraint_until", "prior_propagation", "context_size")
 #: the ensemble settings that only act after pre-training (h refitted in the adaptive phase)
 ENSEMBLE_FIELDS_UNUSED_IN_PRETRAINING = ("refit_in_adapt",)
 

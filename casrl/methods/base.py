@@ -226,6 +226,10 @@ class ContextRecorder:
         self._ctx_act.append(np.asarray(action, dtype=np.float32))
         self._ctx_next.append(np.asarray(next_obs, dtype=np.float32))
 
+    def transitions_seen(self) -> int:
+        """How many transitions of the current episode have been observed."""
+        return len(self._ctx_obs)
+
     def recent_context(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """The last ``n`` transitions as ``(obs, act, next_obs)`` tensors, or None when there are none."""
         if not self._ctx_obs or n <= 0:

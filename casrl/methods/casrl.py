@@ -290,8 +290,9 @@ class CASRL(ModelBasedMethod):
 
         return JointStep(step, first if pc.first_step_once else None)
 
-    def plans_with_prior(self) -> bool:
-        return self.cfg.planner.prior_constraint
+    def plans_with_prior(self, transitions_seen: int = 0) -> bool:
+        pc = self.cfg.planner
+        return pc.prior_constraint and (pc.prior_constraint_until is None or transitions_seen < pc.prior_constraint_until)
 
     def lockstep_step(self, cells: list[LockstepCell]) -> StepFn:
         """:meth:`learned_step` for ``B`` cells at once: h and g's MLPs over every cell's rows, g's
@@ -371,7 +372,7 @@ class CASRL(ModelBasedMethod):
             return self.pretrain_act(obs)
         with torch.no_grad():
             step = self.learned_step(self.context()) if self.g_ready else self.h_step()
-        return self.plan(obs, step, with_prior=self.cfg.planner.prior_constraint)
+        return self.plan(obs, step, with_prior=self.plans_with_prior(self.transitions_seen()))
 
     # ---- learning -----------------------------------------------------------------
     def end_episode(self, episode: Episode, phase: str) -> dict[str, float]:

@@ -246,7 +246,9 @@ class ModelBasedMethod(ContextRecorder, Method):
 
     # ---- lockstep evaluation -------------------------------------------------------------
     #: the planner's prior rollout in the adaptive and evaluation phases
-    def plans_with_prior(self) -> bool:
+    def plans_with_prior(self, transitions_seen: int = 0) -> bool:
+        """Whether this control step rolls out h alone for the prior constraint, ``transitions_seen``
+        transitions into the episode."""
         return False
 
     def lockstep_cells(self, seeds: list[int]) -> list[LockstepCell]:
@@ -288,7 +290,9 @@ class ModelBasedMethod(ContextRecorder, Method):
             raise ValueError("lockstep is for evaluation episodes")
         with torch.no_grad():
             step = self.lockstep_step(cells)
-        actions = self.planner.plan_many(torch.as_tensor(np.asarray(obs)), step, self.plans_with_prior(),
+        with self.as_cell(cells[0]):  # lockstep cells are at the same step of their episodes
+            seen = self.transitions_seen()
+        actions = self.planner.plan_many(torch.as_tensor(np.asarray(obs)), step, self.plans_with_prior(seen),
                                          [c.cem for c in cells])
         return actions.cpu().numpy().astype(np.float32)
 

@@ -112,7 +112,7 @@ Propagation = Literal["sampled", "member_mean", "ensemble_mean"]
 
 
 class PlannerConfig(Section):
-    added_later = frozenset({"constraint_horizon"})
+    added_later = frozenset({"constraint_horizon", "prior_constraint_until"})
 
     horizon: int = Field(20, ge=1, le=1000)
     particles: int = Field(20, ge=1, le=10_000)
@@ -141,6 +141,12 @@ class PlannerConfig(Section):
     action_cost: float = Field(0.01, ge=0.0, description="planning reward -= action_cost * ||a||^2")
     learned_constraint: bool = True
     prior_constraint: bool = True
+    prior_constraint_until: int | None = Field(
+        None, ge=0, description="CASRL: the prior constraint judges plans only while the episode's context holds "
+        "fewer than this many transitions, and h's prior rollout is skipped after that (None = the whole episode, "
+        "the paper); g has seen the episode by then, and h alone, blind to the episode's parameters, is what refuses "
+        "good plans (a deviation; docs/probes.md, batch 14)"
+    )
     action_constraint: bool = True
     dtype: Literal["auto", "float32", "bfloat16"] = Field(
         "auto",

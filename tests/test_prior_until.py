@@ -1,0 +1,81 @@
+"""``planner.prior_constraint_until``: h's prior constraint guards an episode's first N control steps only."""
+
+import numpy as np
+import torch
+
+from casrl import RunSpec
+from casrl.planning.mpc import PlannerConfig
+from casrl.pretrain_cache import pretrain_key
+from casrl.registry import make_env, make_task, method_class
+from casrl.run import build_schedule, resolve_config, run_episode, run_lockstep
+from tiny_study import TINY_STUDY
+
+STEPS = 12  # TINY_STUDY's episode length
+
+
+def _first_adaptive_episode(**extra: object) -> tuple[list[bool], np.ndarray, list[bool]]:
+    """The prior flag and the action of every control step of the first adaptive episode, then the
+    prior flags of a lockstep evaluation's steps."""
+    overrides = {**TINY_STUDY, "adapt_episodes": 1, "eval.lockstep": True, "eval.grid_size": 2, **extra}
+    spec = RunSpec(env="cartpole", method="casrl", seed=5, preset="study", overrides=overrides, threads=1)
+    cfg = resolve_config(spec)
+    method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
+    env = make_env("cartpole", cfg.env.episode_steps)
+    flags: list[bool] = []
+    actions: list[np.ndarray] = []
+    lock_flags: list[bool] = []
+    plan, plan_many = method.planner.plan, method.planner.plan_many
+
+    def recording_plan(obs, step, with_prior, constraints=None, should_stop=None):  # noqa: ANN001, ANN202
+        a = plan(obs, step, with_prior, constraints, should_stop)
+        if method.phase_now == "adapt":
+            flags.append(with_prior)
+            actions.append(a.numpy().copy())
+        return a
+
+    def recording_plan_many(obs, step, with_prior, *rest, **kw):  # noqa: ANN001, ANN202
+        lock_flags.append(with_prior)
+        return plan_many(obs, step, with_prior, *rest, **kw)
+
+    method.planner.plan, method.planner.plan_many = recording_plan, recording_plan_many
+    schedule = build_schedule(cfg, "cartpole", spec.seed, True)
+    train = [p for p in schedule if p.phase != "eval"]
+    for k, ep in enumerate(train):
+        method.phase_now = ep.phase
+        run_episode(env, method, ep, None)
+        if k + 1 == len(train) or train[k + 1].phase != ep.phase:
+            method.end_phase(ep.phase)
+    method.phase_now = "eval"
+    evals = [p for p in schedule if p.phase == "eval"][:2]
+    run_lockstep([make_env("cartpole", cfg.env.episode_steps) for _ in evals], method, evals, spec.seed, None)
+    return flags, np.stack(actions), lock_flags
+
+
+def test_the_prior_constraint_stops_after_n_transitions_in_adaptation_and_in_lockstep() -> None:
+    flags, _, lock = _first_adaptive_episode(**{"planner.prior_constraint_until": 5})
+    assert flags == [True] * 5 + [False] * (STEPS - 5)
+    assert lock == [True] * 5 + [False] * (STEPS - 5)
+
+
+def test_its_ends_are_the_paper_and_the_no_prior_ablation_bit_for_bit() -> None:
+    flags, default, _ = _first_adaptive_episode()
+    assert flags == [True] * STEPS
+    _, never_off, _ = _first_adaptive_episode(**{"planner.prior_constraint_until": 10_000})
+    assert np.array_equal(default, never_off)
+    flags, off_at_once, _ = _first_adaptive_episode(**{"planner.prior_constraint_until": 0})
+    _, no_prior, _ = _first_adaptive_episode(**{"planner.prior_constraint": False})
+    assert flags == [False] * STEPS and np.array_equal(off_at_once, no_prior)
+    # whether the prior constraint changes a plan when it is on is test_planner's
+    # test_prior_constraint_alone_also_keeps_out; here it never binds (h after two tiny T_pre episodes)
+
+
+def test_it_leaves_pretraining_and_recorded_keys_alone() -> None:
+    def key(**extra: object) -> str:
+        spec = RunSpec(env="cartpole", method="casrl", seed=5, preset="study", overrides={**TINY_STUDY, **extra})
+        cfg = resolve_config(spec)
+        method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
+        return pretrain_key("cartpole", spec.seed, method.pretrain_signature())
+
+    assert key() == key(**{"planner.prior_constraint_until": 20})
+    assert key() != key(**{"planner.delta": 0.2})  # the key does see planner settings that pre-training uses
+    assert "prior_constraint_until" not in PlannerConfig().model_dump()
