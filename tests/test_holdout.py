@@ -62,12 +62,14 @@ def test_the_default_leaves_every_recorded_key_alone_and_fixed_is_its_own_pretra
                    overrides={"env.episode_steps": 10, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 1}, "adapt_episodes": 1})
     assert "holdout_split" not in resolve_config(spec).ensemble.model_dump()
     cache = MemoryPretrainCache()
-    keys = []
+    keys, holdout_nll = [], []
     for extra in ({}, {"ensemble.holdout_split": "fixed"}):
         sink = ListSink()
         out = run(RunSpec(**{**spec.model_dump(), "overrides": {**spec.overrides, **extra}}), sink,
                   MemoryCheckpointStore(), pretrain_cache=cache)
         assert out["pretrain_cache_hit"] is False
         keys.append(out["pretrain_cache_key"])
-        assert all(r["metrics"]["h_epochs"] >= 1 for r in sink.records if "h_epochs" in r["metrics"])
+        holdout_nll.append([r["metrics"]["h_holdout_nll"] for r in sink.records if "h_holdout_nll" in r["metrics"]])
     assert keys[0] != keys[1]
+    # the run's fits score another holdout under `fixed`: the option reaches h's fit through run()
+    assert holdout_nll[0] and len(holdout_nll[0]) == len(holdout_nll[1]) and holdout_nll[0] != holdout_nll[1]
