@@ -6,9 +6,11 @@ Two studies whose schedules share their first episodes (a longer budget, a rerun
 another day) must repeat each other there bit for bit on one host kind; that is a free
 reproducibility check. For every (method, seed) in both exports this compares the rows of
 pre-training and of the first ``--adapt-episodes`` adaptive episodes (``metrics.csv``:
-phase, episode, cell, name -> value), timing metrics left out (``casrl.sinks.TIMING_METRICS``:
-they measure the host, not the run), empty equal to empty. It prints the equal and differing
-counts and the first differing row in schedule order. The last line is JSON.
+phase, episode, cell, name -> value), timing metrics left out, empty equal to empty. Which
+metrics are compared and what "schedule order" is are the store's own rules for a replayed
+record (``service.core.mending.compared`` and ``schedule_position``), so this check and the
+store's divergence check agree on both. It prints the equal and differing counts and the
+first differing row in schedule order. The last line is JSON.
 """
 
 from __future__ import annotations
@@ -21,10 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from casrl.sinks import TIMING_METRICS  # noqa: E402
+from casrl.run import PHASES  # noqa: E402
+from service.core.mending import compared, schedule_position  # noqa: E402
 
-PHASE_ORDER = {"pretrain": 0, "adapt": 1, "eval": 2}
-Key = tuple[int, int, str, str]  # phase order, episode, cell, name
+Key = tuple[int, int, str, str]  # phase's rank, episode, cell, name: sorts in schedule order
 
 
 def rows_by_job(export: Path, adapt_episodes: int, method: str | None) -> dict[tuple[str, int], dict[Key, str]]:
@@ -33,12 +35,12 @@ def rows_by_job(export: Path, adapt_episodes: int, method: str | None) -> dict[t
     out: dict[tuple[str, int], dict[Key, str]] = {}
     with open(export / "metrics.csv", newline="") as fh:
         for r in csv.DictReader(fh):
-            if r["job_id"] not in finished or r["name"] in TIMING_METRICS or (method and r["method"] != method):
+            if r["job_id"] not in finished or not compared(r["name"]) or (method and r["method"] != method):
                 continue
             phase, episode = r["phase"], int(r["episode"])
             if phase == "eval" or (phase == "adapt" and episode >= adapt_episodes):
                 continue
-            out.setdefault((r["method"], int(r["seed"])), {})[(PHASE_ORDER[phase], episode, r["cell"], r["name"])] = r["value"]
+            out.setdefault((r["method"], int(r["seed"])), {})[(*schedule_position(phase, episode), r["cell"], r["name"])] = r["value"]
     return out
 
 
@@ -48,7 +50,7 @@ def compare(a: dict[Key, str], b: dict[Key, str]) -> dict[str, object]:
     first = None
     if differing:
         k = differing[0]
-        first = {"phase": [p for p, i in PHASE_ORDER.items() if i == k[0]][0], "episode": k[1], "cell": k[2],
+        first = {"phase": PHASES[k[0]], "episode": k[1], "cell": k[2],
                  "name": k[3], "a": a.get(k), "b": b.get(k)}
     return {"rows": len(keys), "equal": len(keys) - len(differing), "differing": len(differing), "first_difference": first}
 
