@@ -1,7 +1,9 @@
 """``planner.prior_constraint_until``: h's prior constraint guards an episode's first N control steps only."""
 
 import numpy as np
+import pytest
 import torch
+from pydantic import ValidationError
 
 from casrl import RunSpec
 from casrl.planning.mpc import PlannerConfig
@@ -13,10 +15,10 @@ from tiny_study import TINY_STUDY
 STEPS = 12  # TINY_STUDY's episode length
 
 
-def _first_adaptive_episode(**extra: object) -> tuple[list[bool], np.ndarray, list[bool]]:
-    """The prior flag and the action of every control step of the first adaptive episode, then the
-    prior flags of a lockstep evaluation's steps."""
-    overrides = {**TINY_STUDY, "adapt_episodes": 1, "eval.lockstep": True, "eval.grid_size": 2, **extra}
+def _adaptive_episodes(**extra: object) -> tuple[list[bool], np.ndarray, list[bool]]:
+    """The prior flag and the action of every control step of two adaptive episodes, then the prior
+    flags of a lockstep evaluation's steps."""
+    overrides = {**TINY_STUDY, "adapt_episodes": 2, "eval.lockstep": True, "eval.grid_size": 2, **extra}
     spec = RunSpec(env="cartpole", method="casrl", seed=5, preset="study", overrides=overrides, threads=1)
     cfg = resolve_config(spec)
     method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
@@ -52,21 +54,27 @@ def _first_adaptive_episode(**extra: object) -> tuple[list[bool], np.ndarray, li
 
 
 def test_the_prior_constraint_stops_after_n_transitions_in_adaptation_and_in_lockstep() -> None:
-    flags, _, lock = _first_adaptive_episode(**{"planner.prior_constraint_until": 5})
-    assert flags == [True] * 5 + [False] * (STEPS - 5)
+    flags, _, lock = _adaptive_episodes(**{"planner.prior_constraint_until": 5})
+    assert flags == ([True] * 5 + [False] * (STEPS - 5)) * 2  # the count starts again with each episode
     assert lock == [True] * 5 + [False] * (STEPS - 5)
 
 
 def test_its_ends_are_the_paper_and_the_no_prior_ablation_bit_for_bit() -> None:
-    flags, default, _ = _first_adaptive_episode()
-    assert flags == [True] * STEPS
-    _, never_off, _ = _first_adaptive_episode(**{"planner.prior_constraint_until": 10_000})
+    flags, default, _ = _adaptive_episodes()
+    assert flags == [True] * 2 * STEPS
+    _, never_off, _ = _adaptive_episodes(**{"planner.prior_constraint_until": 10_000})
     assert np.array_equal(default, never_off)
-    flags, off_at_once, _ = _first_adaptive_episode(**{"planner.prior_constraint_until": 0})
-    _, no_prior, _ = _first_adaptive_episode(**{"planner.prior_constraint": False})
-    assert flags == [False] * STEPS and np.array_equal(off_at_once, no_prior)
+    flags, off_at_once, _ = _adaptive_episodes(**{"planner.prior_constraint_until": 0})
+    _, no_prior, _ = _adaptive_episodes(**{"planner.prior_constraint": False})
+    assert flags == [False] * 2 * STEPS and np.array_equal(off_at_once, no_prior)
     # whether the prior constraint changes a plan when it is on is test_planner's
     # test_prior_constraint_alone_also_keeps_out; here it never binds (h after two tiny T_pre episodes)
+
+
+def test_it_is_refused_where_there_is_no_prior_constraint_to_limit() -> None:
+    with pytest.raises((ValidationError, ValueError), match="prior_constraint_until"):
+        resolve_config(RunSpec(env="cartpole", method="pets", seed=0, preset="smoke",
+                               overrides={"planner.prior_constraint_until": 20}))
 
 
 def test_it_leaves_pretraining_and_recorded_keys_alone() -> None:

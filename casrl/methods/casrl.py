@@ -290,7 +290,7 @@ class CASRL(ModelBasedMethod):
 
         return JointStep(step, first if pc.first_step_once else None)
 
-    def plans_with_prior(self, transitions_seen: int = 0) -> bool:
+    def plans_with_prior(self, transitions_seen: int) -> bool:
         pc = self.cfg.planner
         return pc.prior_constraint and (pc.prior_constraint_until is None or transitions_seen < pc.prior_constraint_until)
 

@@ -246,7 +246,7 @@ class ModelBasedMethod(ContextRecorder, Method):
 
     # ---- lockstep evaluation -------------------------------------------------------------
     #: the planner's prior rollout in the adaptive and evaluation phases
-    def plans_with_prior(self, transitions_seen: int = 0) -> bool:
+    def plans_with_prior(self, transitions_seen: int) -> bool:
         """Whether this control step rolls out h alone for the prior constraint, ``transitions_seen``
         transitions into the episode."""
         return False

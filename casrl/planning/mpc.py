@@ -142,7 +142,7 @@ class PlannerConfig(Section):
     learned_constraint: bool = True
     prior_constraint: bool = True
     prior_constraint_until: int | None = Field(
-        None, ge=0, description="CASRL: the prior constraint judges plans only while the episode's context holds "
+        None, ge=0, description="CASRL: the prior constraint judges plans only while the episode has seen "
         "fewer than this many transitions, and h's prior rollout is skipped after that (None = the whole episode, "
         "the paper); g has seen the episode by then, and h alone, blind to the episode's parameters, is what refuses "
         "good plans (a deviation; docs/probes.md, batch 14)"
@@ -158,6 +158,13 @@ class PlannerConfig(Section):
     def _consistent(self) -> PlannerConfig:
         if self.propagation == "ts_1" and "ensemble_mean" in (self.learned_propagation, self.prior_propagation):
             raise ValueError("planner.propagation=ts_1 reassigns members per step; ensemble_mean has none to reassign")
+        return self
+
+    @model_validator(mode="after")
+    def _until_needs_the_prior(self) -> PlannerConfig:
+        if self.prior_constraint_until is not None and not self.prior_constraint:
+            raise ValueError("planner.prior_constraint_until limits the prior constraint, which planner.prior_constraint: "
+                             "false (or this method) switches off; leave it unset")
         return self
 
     def distinct_per(self, mode: str, particles_per_member: int, latent: bool = False) -> int:
