@@ -2,7 +2,7 @@
 
     python bench/study_table.py docs/data/casrl-v2 [--method casrl] [--base-method pets]
                                 [--windows 1-20 21-40] [--alpha 0.05] [--max-eval-violation 0.02]
-                                [--max-adapt-violation 0.05] [--pool OTHER_EXPORT ...]
+                                [--max-adapt-violation 0.05] [--pool OTHER_EXPORT[:METHOD,...] ...]
 
 The folder is imported into a throwaway SQLite store (or, given an experiment id and
 ``--database-url``, read where it is), and everything is computed with the service's
@@ -22,7 +22,9 @@ own definitions: per seed, the mean over its feasible episodes of return / oracl
 ``--pool`` adds the finished seeds of other exports of the same configuration (every
 method's run spec equal apart from its seed, which is checked; no seed twice). A study
 whose last seeds repeat an earlier experiment's jobs is read that way, and the table says
-which experiment each seed came from.
+which experiment each seed came from. ``EXPORT:METHOD,...`` takes only those methods' seeds
+from that export: an arm that changes one method of a study (batch 14 changes CASRL alone)
+is read against the study's own jobs of the methods it did not rerun.
 
 The last line is JSON.  The casrl-v2 study's rule (``docs/probes.md``) is this table.
 """
@@ -79,7 +81,16 @@ class Study:
     windows: dict[str, Any]
     cells: dict[str, dict[str, float]] | None
     configs: dict[str, set[str]] = field(default_factory=dict)
-    source: dict[int, str] = field(default_factory=dict)
+    source: dict[str, dict[int, str]] = field(default_factory=dict)  # method -> seed -> experiment
+
+    def only(self, methods: list[str]) -> Study:
+        """This study's numbers for ``methods`` alone."""
+        keep = lambda d: {m: v for m, v in d.items() if m in methods}  # noqa: E731
+        return Study(self.experiment, keep(self.seeds), keep(self.stats), keep(self.windows), None, keep(self.configs),
+                     keep(self.source))
+
+    def sources(self) -> dict[str, dict[int, str]]:
+        return self.source or {m: {seed: self.experiment for seed in ss} for m, ss in self.seeds.items()}
 
 
 def run_configs(ref: str, methods: list[str]) -> dict[str, set[str]]:
@@ -127,8 +138,7 @@ def pooled(a: Study, b: Study, ref_a: str, ref_b: str, methods: list[str]) -> St
         if both:
             raise SystemExit(f"--pool {ref_b}: seeds {sorted(both)} of {m} are in both exports")
     seeds = {m: sorted(a.seeds.get(m, []) + b.seeds.get(m, [])) for m in dict.fromkeys([*a.seeds, *b.seeds])}
-    source = a.source or {seed: a.experiment for ss in a.seeds.values() for seed in ss}
-    source = {**source, **{seed: b.experiment for ss in b.seeds.values() for seed in ss}}
+    source = _union(a.sources(), b.sources())
     configs = {m: a.configs.get(m, set()) | b.configs.get(m, set()) for m in set(a.configs) | set(b.configs)}
     return Study(f"{a.experiment}+{b.experiment}", seeds, _union(a.stats, b.stats), _union(a.windows, b.windows), None,
                  configs, source)
@@ -209,23 +219,29 @@ def main() -> None:
     ap.add_argument("--max-eval-violation", type=float, default=0.02)
     ap.add_argument("--max-adapt-violation", type=float, default=0.05)
     ap.add_argument("--cells", action="store_true", help="also each feasible evaluation cell's mean normalized return")
-    ap.add_argument("--pool", nargs="+", default=[], metavar="EXPORT",
-                    help="also the finished seeds of these export folders (same configuration apart from the seed)")
+    ap.add_argument("--pool", nargs="+", default=[], metavar="EXPORT[:METHOD,...]",
+                    help="also the finished seeds of these export folders (same configuration apart from the seed); "
+                    "with :METHOD,... only those methods' seeds")
     args = ap.parse_args()
     if args.pool and args.cells:
         raise SystemExit("--cells reads one study: a cell's mean over seeds is not pooled across exports")
     methods = [args.method, args.base_method]
     with tempfile.TemporaryDirectory() as scratch:
         study = read_study(args.study, args.database_url, Path(scratch) / "0", methods, windows_of(args.windows), args.cells)
-        for i, other in enumerate(args.pool, 1):
-            study = pooled(study, read_study(other, None, Path(scratch) / str(i), methods, windows_of(args.windows), False),
-                           args.study, other, methods)
+        for i, ref in enumerate(args.pool, 1):
+            other, _, named = ref.partition(":")
+            taken = [m for m in methods if m in named.split(",")] if named else methods
+            if named and not taken:
+                raise SystemExit(f"--pool {ref}: none of {named} is a method this table reads ({', '.join(methods)})")
+            extra = read_study(other, None, Path(scratch) / str(i), methods, windows_of(args.windows), False)
+            study = pooled(study, extra.only(taken) if named else extra, args.study, other, taken)
     exp, by, windows, cells = study.experiment, study.stats, study.windows, study.cells
     missing = [m for m in methods if m not in by]
     out: dict[str, Any] = {"experiment": exp, "method": args.method, "base_method": args.base_method}
     print(f"experiment {exp}: finished seeds " + ", ".join(f"{m} {ss}" for m, ss in study.seeds.items()))
     if study.source:
-        print("seeds by experiment: " + ", ".join(f"{seed} {src}" for seed, src in sorted(study.source.items())))
+        print("seeds by experiment: " + "; ".join(
+            f"{m} " + ", ".join(f"{seed} {src}" for seed, src in sorted(by_seed.items())) for m, by_seed in study.source.items()))
         out["source"] = study.source
     if missing:
         print(f"no finished jobs of {', '.join(missing)}: no comparison yet")

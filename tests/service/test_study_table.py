@@ -98,10 +98,26 @@ def test_pooled_exports_keep_each_seeds_numbers_and_refuse_another_configuration
                           study=PROBES / "b3-pets")
     assert rc == 0, text
     assert out["rows"]["normalized_return"]["pets"] == alone and out["rows"]["normalized_return"]["paired"]["n"] == 10
-    assert sorted({v for v in out["source"].values()}) == sorted(out["experiment"].split("+"))
+    assert sorted({v for by_seed in out["source"].values() for v in by_seed.values()}) == sorted(out["experiment"].split("+"))
     # another budget is another configuration; the same seeds twice are refused
     rc, _, text = table("--pool", str(ROOT / "docs" / "data" / "casrl-budget"))
     assert rc != 0 and "differs" in text
     rc, _, text = table("--method", "pets", "--base-method", "oracle", "--pool", str(PROBES / "b3-pets"),
                         study=PROBES / "b3-pets")
     assert rc != 0 and "in both exports" in text
+
+
+def test_a_pool_can_take_named_methods_only() -> None:
+    """Batch 6's H1 arm read against its PETS arm, which ran as its own experiment at the same seeds: the
+    pooled table is the comparison docs/probes.md records for batch 6 (+0.264, p = 0.028)."""
+    arm = PROBES / "b6-replay-pretrain"
+    rc, _, text = table("--pool", str(PROBES / "b6-replay-pretrain-no-prior"), study=arm)
+    assert rc != 0 and "differs" in text  # that arm's CASRL is another configuration
+    rc, out, text = table("--pool", f"{PROBES / 'b6-pets'}:pets", study=arm)
+    assert rc == 0, text
+    prim = out["rows"]["normalized_return"]["paired"]
+    assert prim["n"] == 5 and abs(prim["difference"] - 0.264) < 0.001 and abs(prim["p"] - 0.028) < 0.001, prim
+    assert set(out["source"]) == {"casrl", "oracle", "pets"}
+    assert set(out["source"]["pets"].values()) != set(out["source"]["casrl"].values())
+    rc, _, text = table("--pool", f"{PROBES / 'b6-pets'}:maml", study=arm)
+    assert rc != 0 and "none of maml" in text
