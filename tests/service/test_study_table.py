@@ -121,3 +121,14 @@ def test_a_pool_can_take_named_methods_only() -> None:
     assert set(out["source"]["pets"].values()) != set(out["source"]["casrl"].values())
     rc, _, text = table("--pool", f"{PROBES / 'b6-pets'}:maml", study=arm)
     assert rc != 0 and "none of maml" in text
+
+
+def test_batch_14s_table_is_one_command() -> None:
+    """H8's CASRL read against casrl-v3's PETS jobs at the same seeds (docs/probes.md, batch 14)."""
+    data = ROOT / "docs" / "data"
+    rc, out, text = table("--pool", f"{data / 'casrl-v3'}:pets", f"{data / 'casrl-budget'}:pets",
+                          study=data / "casrl-v3-prior-until")
+    assert rc == 0, text
+    prim = out["rows"]["normalized_return"]["paired"]
+    assert prim["n"] == 5 and abs(prim["difference"] - 0.268) < 0.001 and abs(prim["p"] - 0.025) < 0.001, prim
+    assert out["primary_beats"] and out["bounds"]["within"]
