@@ -10,9 +10,8 @@ import pytest
 import torch
 
 from casrl import RunSpec
-from casrl.registry import make_env, make_task, method_class
-from casrl.run import build_schedule, resolve_config, run_episode
-from tiny_study import TINY_STUDY
+from casrl.run import resolve_config
+from tiny_study import TINY_STUDY, trained
 
 TINY = {**TINY_STUDY, "anp.evidence_gate": True}
 
@@ -21,16 +20,7 @@ TINY = {**TINY_STUDY, "anp.evidence_gate": True}
 def gated():
     """CASRL with the gate after pre-training and one adaptive episode, with that episode."""
     spec = RunSpec(env="cartpole", method="casrl", seed=5, preset="study", overrides=TINY, threads=1)
-    cfg = resolve_config(spec)
-    method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
-    schedule = build_schedule(cfg, "cartpole", spec.seed, True)
-    env = make_env("cartpole", cfg.env.episode_steps)
-    for k, plan in enumerate(schedule):
-        run_episode(env, method, plan, None)
-        if schedule[k + 1].phase != plan.phase:
-            method.end_phase(plan.phase)
-        if plan.phase == "adapt":
-            break
+    method, _, _, _ = trained(spec, stop=lambda plan: plan.phase == "adapt")
     return method, method.replay.episodes[-1]  # the adaptive episode (T_pre stays out of g's replay here)
 
 

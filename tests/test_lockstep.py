@@ -18,11 +18,11 @@ from casrl.checkpoint import MemoryCheckpointStore
 from casrl.planning.cem import CEM, CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig
 from casrl.planning.rollout import JointStep
-from casrl.registry import make_env, make_task, method_class
-from casrl.run import _seed, build_schedule, resolve_config, run_episode, run_lockstep
+from casrl.registry import make_env
+from casrl.run import _seed, resolve_config, run_lockstep
 from casrl.sinks import ListSink
 from resume_helpers import assert_same_numbers
-from tiny_study import TINY_STUDY
+from tiny_study import TINY_STUDY, trained
 
 TINY = {**TINY_STUDY, "eval.grid_size": {"l": 2, "p_m": 1, "c_m": 2}}
 
@@ -36,17 +36,7 @@ def adapted(request):
     """A method after pre-training and adaptation, with its evaluation plans (the gate weighs each cell's own context)."""
     method_name, _, gate = request.param.partition("+")
     spec = _spec(method_name, **{"eval.lockstep": True}, **({"anp.evidence_gate": True} if gate else {}))
-    cfg = resolve_config(spec)
-    cls = method_class(spec.method)
-    method = cls(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
-    schedule = build_schedule(cfg, "cartpole", spec.seed, cls.pretrains)
-    env = make_env("cartpole", cfg.env.episode_steps)
-    for k, plan in enumerate(schedule):
-        if plan.phase == "eval":
-            break
-        run_episode(env, method, plan, None)
-        if schedule[k + 1].phase != plan.phase:
-            method.end_phase(plan.phase)
+    method, cfg, schedule, _ = trained(spec)
     return method, [p for p in schedule if p.phase == "eval"], cfg
 
 

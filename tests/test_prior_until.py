@@ -9,8 +9,8 @@ from casrl import RunSpec
 from casrl.planning.mpc import PlannerConfig
 from casrl.pretrain_cache import pretrain_key
 from casrl.registry import make_env, make_task, method_class
-from casrl.run import build_schedule, resolve_config, run_episode, run_lockstep
-from tiny_study import TINY_STUDY
+from casrl.run import resolve_config, run_lockstep
+from tiny_study import TINY_STUDY, trained
 
 STEPS = 12  # TINY_STUDY's episode length
 
@@ -20,34 +20,31 @@ def _adaptive_episodes(**extra: object) -> tuple[list[bool], np.ndarray, list[bo
     flags of a lockstep evaluation's steps."""
     overrides = {**TINY_STUDY, "adapt_episodes": 2, "eval.lockstep": True, "eval.grid_size": 2, **extra}
     spec = RunSpec(env="cartpole", method="casrl", seed=5, preset="study", overrides=overrides, threads=1)
-    cfg = resolve_config(spec)
-    method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
-    env = make_env("cartpole", cfg.env.episode_steps)
     flags: list[bool] = []
     actions: list[np.ndarray] = []
     lock_flags: list[bool] = []
-    plan, plan_many = method.planner.plan, method.planner.plan_many
+    phase: list[str] = []
 
-    def recording_plan(obs, step, with_prior, constraints=None, should_stop=None):  # noqa: ANN001, ANN202
-        a = plan(obs, step, with_prior, constraints, should_stop)
-        if method.phase_now == "adapt":
-            flags.append(with_prior)
-            actions.append(a.numpy().copy())
-        return a
+    def record(method, plan):  # noqa: ANN001, ANN202
+        """Before the first episode, wrap the planner so each call's prior flag is recorded."""
+        if not phase:
+            def recording_plan(obs, step, with_prior, constraints=None, should_stop=None):  # noqa: ANN001, ANN202
+                a = plan_one(obs, step, with_prior, constraints, should_stop)
+                if phase[-1] == "adapt":
+                    flags.append(with_prior)
+                    actions.append(a.numpy().copy())
+                return a
 
-    def recording_plan_many(obs, step, with_prior, *rest, **kw):  # noqa: ANN001, ANN202
-        lock_flags.append(with_prior)
-        return plan_many(obs, step, with_prior, *rest, **kw)
+            def recording_plan_many(obs, step, with_prior, *rest, **kw):  # noqa: ANN001, ANN202
+                lock_flags.append(with_prior)
+                return plan_many(obs, step, with_prior, *rest, **kw)
 
-    method.planner.plan, method.planner.plan_many = recording_plan, recording_plan_many
-    schedule = build_schedule(cfg, "cartpole", spec.seed, True)
-    train = [p for p in schedule if p.phase != "eval"]
-    for k, ep in enumerate(train):
-        method.phase_now = ep.phase
-        run_episode(env, method, ep, None)
-        if k + 1 == len(train) or train[k + 1].phase != ep.phase:
-            method.end_phase(ep.phase)
-    method.phase_now = "eval"
+            plan_one, plan_many = method.planner.plan, method.planner.plan_many
+            method.planner.plan, method.planner.plan_many = recording_plan, recording_plan_many
+        phase.append(plan.phase)
+
+    method, cfg, schedule, _ = trained(spec, before=record)
+    phase.append("eval")
     evals = [p for p in schedule if p.phase == "eval"][:2]
     run_lockstep([make_env("cartpole", cfg.env.episode_steps) for _ in evals], method, evals, spec.seed, None)
     return flags, np.stack(actions), lock_flags

@@ -6,9 +6,8 @@ from pydantic import ValidationError
 
 from casrl import RunSpec
 from casrl.buffer import Episode, EpisodicReplay
-from casrl.registry import make_env, make_task, method_class
-from casrl.run import build_schedule, resolve_config, run_episode
-from tiny_study import TINY_STUDY
+from casrl.run import resolve_config
+from tiny_study import TINY_STUDY, trained
 
 
 def _episode(i: float) -> Episode:
@@ -33,14 +32,7 @@ def test_pinned_episodes_sit_outside_the_cap_and_survive_a_checkpoint() -> None:
 def _replay_after_adaptation(**extra: object) -> tuple[list[Episode], list[Episode]]:
     overrides = {**TINY_STUDY, "adapt_episodes": 3, "anp.replay_episodes": 2, "anp.replay_pretrain": True, **extra}
     spec = RunSpec(env="cartpole", method="casrl", seed=3, preset="study", overrides=overrides, threads=1)
-    cfg = resolve_config(spec)
-    method = method_class("casrl")(cfg, make_task("cartpole", cfg.env.episode_steps), torch.device("cpu"), spec.seed)
-    env = make_env("cartpole", cfg.env.episode_steps)
-    schedule = [p for p in build_schedule(cfg, "cartpole", spec.seed, True) if p.phase != "eval"]
-    for k, plan in enumerate(schedule):
-        run_episode(env, method, plan, None)
-        if k + 1 == len(schedule) or schedule[k + 1].phase != plan.phase:
-            method.end_phase(plan.phase)
+    method, _, _, _ = trained(spec)
     return method.replay.episodes, method.pretrain_data.episodes
 
 

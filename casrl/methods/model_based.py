@@ -245,7 +245,6 @@ class ModelBasedMethod(ContextRecorder, Method):
         return self.plan(obs, self.h_step(), with_prior=False, constraints=constraints)
 
     # ---- lockstep evaluation -------------------------------------------------------------
-    #: the planner's prior rollout in the adaptive and evaluation phases
     def plans_with_prior(self, transitions_seen: int) -> bool:
         """Whether this control step rolls out h alone for the prior constraint, ``transitions_seen``
         transitions into the episode."""
