@@ -3,8 +3,9 @@
     python bench/probe_compare.py BASE VARIANT [--method casrl] [--base-method pets] [--database-url URL]
                                   [--alpha 0.1] [--max-violation 0.02]
 
-``BASE`` and ``VARIANT`` are experiment ids in one store (``DATABASE_URL``, or the local
-``casrl-data`` one).  Either may be several ids joined by commas, batches at disjoint seeds
+``BASE`` and ``VARIANT`` are export folders (``casrl export``; they are imported into one
+throwaway store, so a committed batch is compared by one command) or experiment ids in one
+store (``DATABASE_URL``, or the local ``casrl-data`` one).  Either may be several joined by commas, batches at disjoint seeds
 read as one pool (each normalised by its own oracle jobs); a seed in two of them is refused,
 since the pairing is by seed.  For ``--method`` in each, the per-seed statistics come from
 ``service.results.summary.seed_stats`` (the definitions ``/summary`` serves: normalized
@@ -20,11 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
+from pathlib import Path
 from typing import Any
 
 from service.core.db import Database
-from service.core.settings import Settings
 from service.results.cache import MetricCache
+from service.results.experiment_refs import open_experiments
 from service.results.significance import paired
 from service.results.summary import seed_stats
 
@@ -59,10 +62,16 @@ def main() -> None:
     ap.add_argument("--alpha", type=float, default=0.1)
     ap.add_argument("--max-violation", type=float, default=0.02)
     args = ap.parse_args()
-    url = args.database_url or Settings().resolved_database_url
-    db = Database.from_url(url)
     base_method = args.base_method or args.method
-    a, b = per_seed(db, args.variant, args.method), per_seed(db, args.base, base_method)
+    base_refs, variant_refs = args.base.split(","), args.variant.split(",")
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            db, ids = open_experiments(base_refs + variant_refs, args.database_url, Path(scratch))
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
+        base_ids, variant_ids = ",".join(ids[:len(base_refs)]), ",".join(ids[len(base_refs):])
+        a, b = per_seed(db, variant_ids, args.method), per_seed(db, base_ids, base_method)
+        db.engine.dispose()
     out: dict[str, Any] = {"base": args.base, "variant": args.variant, "method": args.method, "base_method": base_method}
     for name in STATS:
         test = paired(a[name], b[name]).as_dict()

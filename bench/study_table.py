@@ -43,29 +43,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from service.core.db import Database, migrate  # noqa: E402
-from service.core.settings import Settings  # noqa: E402
+from service.core.db import Database  # noqa: E402
 from service.results.aggregate import cell_means, row_means, spread  # noqa: E402
 from service.results.cache import MetricCache  # noqa: E402
 from service.results.jobs import column_rows, episode_matrix, read_columns  # noqa: E402
 from service.results.significance import paired  # noqa: E402
 from service.results.summary import seed_stats  # noqa: E402
 from service.results.summary_table import cell  # noqa: E402
-from service.results.transfer import import_export, read_manifest  # noqa: E402
+from service.results.experiment_refs import open_experiment  # noqa: E402
 
 ADAPT_KEYS = [("adapt", "normalized_return"), ("adapt", "mse_safe"), ("adapt", "prior_mse_safe")]
-
-
-def open_study(ref: str, database_url: str | None, scratch: Path) -> tuple[Database, str]:
-    """The store and the experiment id: an export folder goes into a fresh SQLite file under ``scratch``."""
-    path = Path(ref)
-    if path.is_dir():
-        db = Database.from_url(f"sqlite:///{scratch / 'study.db'}")
-        migrate(db.engine)
-        import_export(db, path)
-        return db, str(read_manifest(path)["experiment"]["id"])
-    db = Database.from_url(database_url or Settings().resolved_database_url)
-    return db, ref
 
 
 STATS = ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate")
@@ -109,7 +96,10 @@ def run_configs(ref: str, methods: list[str]) -> dict[str, set[str]]:
 def read_study(ref: str, database_url: str | None, scratch: Path, methods: list[str],
                windows: list[tuple[int, int]], with_cells: bool) -> Study:
     scratch.mkdir(parents=True, exist_ok=True)
-    db, exp = open_study(ref, database_url, scratch)
+    try:
+        db, exp = open_experiment(ref, database_url, scratch)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     with db.read() as s:
         stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
     by = {st.group.method: {name: clean(st.by_seed(name)) for name in STATS} for st in stats}

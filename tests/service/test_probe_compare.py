@@ -1,4 +1,4 @@
-"""``bench/probe_compare.py`` on the committed probe exports: one batch, a pool of batches, and a refused pool.
+"""``bench/probe_compare.py`` on the committed probe exports: one batch, a pool, a refused pool, and folders read directly.
 
 The probes' decisions are read from this script, so it is tested on the real records
 it decided from: batches 1 (seeds 0-2) and 3 (seeds 3-7), default and H1 arms, each
@@ -32,9 +32,10 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, str]
     return url, {arm: import_export(db, PROBES / arm).experiment_id for arm in ARMS}
 
 
-def compare(url: str, base: str, variant: str) -> tuple[int, dict]:
+def compare(url: str | None, base: str, variant: str) -> tuple[int, dict]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "probe_compare.py"), base, variant, "--database-url", url],
+    store = ["--database-url", url] if url else []
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "probe_compare.py"), base, variant, *store],
                          capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr.strip().splitlines()[-1]
     return out.returncode, (json.loads(last) if out.returncode == 0 else {"error": last})
@@ -62,3 +63,25 @@ def test_a_pool_holding_one_seed_twice_is_refused(store: tuple[str, dict[str, st
     url, ids = store
     rc, out = compare(url, f"{ids['b3-default']},{ids['b3-replay-pretrain']}", ids["b1-default"])
     assert rc != 0 and "already in the pool" in out["error"], out
+
+
+def test_export_folders_are_read_as_the_ids_of_one_store(store: tuple[str, dict[str, str]]) -> None:
+    """A committed batch is compared by one command, and gives the numbers its imported ids give."""
+    url, ids = store
+    rc_ids, by_ids = compare(url, f"{ids['b1-default']},{ids['b3-default']}", ids["b3-replay-pretrain"])
+    rc_dirs, by_dirs = compare(None, f"{PROBES / 'b1-default'},{PROBES / 'b3-default'}", str(PROBES / "b3-replay-pretrain"))
+    assert rc_ids == rc_dirs == 0, (by_ids, by_dirs)
+    for name in ("normalized_return", "eval_violation_rate", "violation_rate"):
+        assert by_dirs[name]["n"] == 5 and by_dirs[name]["difference"] == by_ids[name]["difference"], name
+    assert by_dirs["decision"] == by_ids["decision"]
+
+
+def test_folders_and_ids_are_not_mixed(store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc, out = compare(url, str(PROBES / "b3-default"), ids["b3-replay-pretrain"])
+    assert rc != 0 and "not export folders" in out["error"] and ids["b3-replay-pretrain"] in out["error"], out
+
+
+def test_a_missing_folder_is_named() -> None:
+    rc, out = compare(None, str(PROBES / "b3-defualt"), str(PROBES / "b3-replay-pretrain"))
+    assert rc != 0 and "no such export folder" in out["error"] and "b3-defualt" in out["error"], out
