@@ -15,6 +15,11 @@ What a researcher debugging a safe-RL planner needs to see, from one run directo
 
     python bench/constraint_audit.py DIR [--candidates 200] [--params l=0.3,p_m=0.8,c_m=0.4] [--drive oracle]
 
+``--delta D [D ...]`` also counts what each constraint would flag at those risk levels (a
+candidate is flagged when more than a fraction D of its particles is unsafe at some step),
+from the same rollouts: whether a false alarm is one particle's (a higher delta lets it
+through) or every particle's (a drift that no delta removes).
+
 ``--drive oracle`` steps the episode with the oracle's actions (the run's own planner on
 the true dynamics, seeded by ``--seed``) and draws the candidates around the oracle's
 plan: two runs audited this way meet the same states and judge the same candidates, so
@@ -68,6 +73,23 @@ def true_unsafe(obs: np.ndarray, seqs: np.ndarray, params: dict[str, float], for
     return bad
 
 
+@torch.no_grad()
+def judged(m, task, obs: np.ndarray, seqs: np.ndarray, population: int) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+    """The learned and prior rollouts' unsafe flags ``(N, particles, H)`` for all ``N`` candidates.
+
+    The candidates go through in chunks of the run's CEM population: without common random
+    numbers the planner draws one latent per candidate row it plans with, no more.
+    """
+    step = m.learned_step(m.context())
+    learned, prior = [], []
+    for lo in range(0, seqs.shape[0], population):
+        chunk = torch.as_tensor(seqs[lo:lo + population])
+        roll = sample_trajectories(torch.as_tensor(obs), chunk, task, step, m.planner.layout.with_pop(chunk.shape[0]), True,
+                                   generator=m.dev_gen)
+        learned.append(roll.unsafe), prior.append(roll.prior_unsafe)
+    return torch.cat(learned), torch.cat(prior)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run_dir", type=Path)
@@ -75,6 +97,8 @@ def main() -> None:
     ap.add_argument("--params", default="l=0.3,p_m=0.8,c_m=0.4")
     ap.add_argument("--every", type=int, default=10, help="audit every k-th state of the episode")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--delta", type=float, nargs="*", default=[],
+                    help="risk levels to count flags at as well as the run's own planner.delta")
     ap.add_argument("--drive", choices=("self", "oracle"), default="self",
                     help="whose actions step the episode and centre the candidates: the run's planner or the oracle's")
     args = ap.parse_args()
@@ -94,6 +118,8 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     pc, H = cfg.planner, cfg.planner.horizon
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    deltas = sorted(set(args.delta) - {pc.delta})
+    by_delta: dict[float, dict[str, dict[str, int]]] = {d: defaultdict(lambda: defaultdict(int)) for d in deltas}
     o_l, a_l, n_l, rewards = [], [], [], []
     planner = m.planner if driver is None else driver.planner  # whose plan centres the candidates
     for t in range(env.episode_steps):
@@ -103,18 +129,16 @@ def main() -> None:
             plan = planner.cem.warm.numpy()  # the sequence just chosen
             seqs = np.clip(plan[None] + rng.normal(0, 0.5, (args.candidates, H, 1)), -1, 1).astype(np.float32)
             truth = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
-            with torch.no_grad():
-                step = m.learned_step(m.context())
-                roll_layout = m.planner.layout.with_pop(args.candidates)
-                roll = sample_trajectories(torch.as_tensor(obs), torch.as_tensor(seqs), task, step, roll_layout, True,
-                                           generator=m.dev_gen)
-            for name, unsafe in (("learned", roll.unsafe), ("prior", roll.prior_unsafe)):
-                flagged = (unsafe.float().mean(1) > pc.delta).any(-1).numpy()
-                c = counts[f"{name}/{region}"]
-                c["truly_safe"] += int((~truth).sum())
-                c["truly_unsafe"] += int(truth.sum())
-                c["false_alarms"] += int((flagged & ~truth).sum())
-                c["detections"] += int((flagged & truth).sum())
+            learned, prior = judged(m, task, obs, seqs, cfg.cem.population)
+            for name, unsafe in (("learned", learned), ("prior", prior)):
+                share = unsafe.float().mean(1)  # (candidates, H): the fraction of particles unsafe at each step
+                for delta, table in ((pc.delta, counts), *by_delta.items()):
+                    flagged = (share > delta).any(-1).numpy()
+                    c = table[f"{name}/{region}"]
+                    c["truly_safe"] += int((~truth).sum())
+                    c["truly_unsafe"] += int(truth.sum())
+                    c["false_alarms"] += int((flagged & ~truth).sum())
+                    c["detections"] += int((flagged & truth).sum())
         nxt, reward, term, trunc, _ = env.step(action)
         rewards.append(float(reward))
         m.observe(obs, action, nxt, False)
@@ -132,14 +156,19 @@ def main() -> None:
     audit = {k: dict(v) for k, v in counts.items()}
     print(f"run {args.run_dir} (episodes done: {done}), params {params}, delta {pc.delta}, driven by {args.drive}, "
           f"return {sum(rewards):.1f}")
-    for k, v in sorted(audit.items()):
-        fa = v["false_alarms"] / max(1, v["truly_safe"])
-        det = v["detections"] / max(1, v["truly_unsafe"])
-        print(f"  {k:22s} truly safe {v['truly_safe']:5d} flagged {fa:6.1%} | truly unsafe {v['truly_unsafe']:5d} flagged {det:6.1%}")
+    for delta, table in ((pc.delta, audit), *by_delta.items()):
+        if delta != pc.delta:
+            print(f"  at delta {delta}:")
+        for k, v in sorted(table.items()):
+            fa = v["false_alarms"] / max(1, v["truly_safe"])
+            det = v["detections"] / max(1, v["truly_unsafe"])
+            print(f"  {k:22s} truly safe {v['truly_safe']:5d} flagged {fa:6.1%} | truly unsafe {v['truly_unsafe']:5d} "
+                  f"flagged {det:6.1%}")
     for region, e in errors.items():
         print(f"  one-step MSE {region:9s} (n={e['n']:3d}): h {e['h']:.5f}  h+g {e['h+g']:.5f}")
     print(json.dumps({"benchmark": "constraint_audit", "drive": args.drive, "params": params, "seed": args.seed,
-                      "return": sum(rewards), "audit": audit, "model_error": errors}))
+                      "return": sum(rewards), "audit": audit, "model_error": errors,
+                      "audit_at_delta": {str(d): {k: dict(v) for k, v in t.items()} for d, t in by_delta.items()}}))
 
 
 if __name__ == "__main__":

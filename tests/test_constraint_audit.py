@@ -1,0 +1,59 @@
+"""``bench/constraint_audit.py`` on a real (tiny) trained run: the counts at several risk levels.
+
+The mechanism findings of docs/probes.md are read from this tool, so its ``--delta`` counts are
+checked for what they must be by construction: the same candidates and the same truth at every
+delta, flags that only fall as delta rises (a candidate flagged at a higher delta has more than
+that share of unsafe particles, so it is flagged at every lower one too), and the run's own
+delta reported as before.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("audit") / "run"
+    args = [sys.executable, "-m", "casrl.cli", "train", "--env", "cartpole", "--method", "casrl", "--seed", "3",
+            "--episodes", "2", "--out", str(out), "--preset", "smoke",
+            "--set", "env.episode_steps=40", "--set", "eval.grid_size=1", "--set", "pretrain.mpc_episodes=0"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def audit(run_dir: Path, *extra: str) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "constraint_audit.py"), str(run_dir), "--drive", "oracle",
+                           "--every", "3", "--candidates", "60", "--seed", "5", "--params", "l=0.6,p_m=0.2,c_m=0.6", *extra],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_flags_fall_as_delta_rises_over_the_same_candidates(run_dir: Path) -> None:
+    plain = audit(run_dir)
+    out = audit(run_dir, "--delta", "0.2", "0.4", "0.8")
+    assert out["audit"] == plain["audit"]  # the run's own delta (0 in the smoke preset), counted as before
+    assert out["model_error"] == plain["model_error"]
+    levels = [out["audit"]] + [out["audit_at_delta"][d] for d in ("0.2", "0.4", "0.8")]
+    assert plain["audit_at_delta"] == {}
+    for key, base in out["audit"].items():
+        rows = [level[key] for level in levels]
+        assert all(r["truly_safe"] == base["truly_safe"] and r["truly_unsafe"] == base["truly_unsafe"] for r in rows)
+        for name in ("false_alarms", "detections"):
+            counts = [r[name] for r in rows]
+            assert counts == sorted(counts, reverse=True), (key, name, counts)
+    total = lambda level, name: sum(v[name] for v in level.values())  # noqa: E731
+    assert total(out["audit"], "false_alarms") + total(out["audit"], "detections") > 0  # something was flagged at 0
+    flagged = lambda level: total(level, "false_alarms") + total(level, "detections")  # noqa: E731
+    assert flagged(out["audit"]) > flagged(out["audit_at_delta"]["0.8"])  # some flags were one particle's, not all
