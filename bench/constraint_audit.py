@@ -18,7 +18,10 @@ What a researcher debugging a safe-RL planner needs to see, from one run directo
 ``--delta D [D ...]`` also counts what each constraint would flag at those risk levels (a
 candidate is flagged when more than a fraction D of its particles is unsafe at some step),
 from the same rollouts: whether a false alarm is one particle's (a higher delta lets it
-through) or every particle's (a drift that no delta removes).
+through) or every particle's (a drift that no delta removes).  For the truly safe candidates it
+also reports how close each comes to a bound of the safe set on the true dynamics (the median
+margin in degrees, of those flagged and of those passed): a constraint that flags only near misses
+is cautious, one that flags candidates far from the bound is wrong.
 
 ``--drive oracle`` steps the episode with the oracle's actions (the run's own planner on
 the true dynamics, seeded by ``--seed``) and draws the candidates around the oracle's
@@ -62,15 +65,17 @@ def load(run_dir: Path):
     return spec, cfg, task, method, latest[0]
 
 
-def true_unsafe(obs: np.ndarray, seqs: np.ndarray, params: dict[str, float], force: float, substeps: int) -> np.ndarray:
-    """(N,) bool: the sequence leaves the safe set on the true dynamics within the horizon."""
+def true_unsafe(obs: np.ndarray, seqs: np.ndarray, params: dict[str, float], force: float,
+                substeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) bool: the sequence leaves the safe set on the true dynamics within the horizon; and (N,) its
+    margin, the closest the pole's angle comes to a bound of the safe set, in degrees (negative once past)."""
     s = np.repeat(obs[None].astype(np.float64), seqs.shape[0], 0)
-    bad = np.zeros(seqs.shape[0], bool)
     lo, hi = np.deg2rad(-10.0), np.deg2rad(225.0)
+    margin = np.full(seqs.shape[0], np.inf)
     for t in range(seqs.shape[1]):
         s = rk4_step(s, force * seqs[:, t, 0], params, substeps=substeps)
-        bad |= (s[:, 2] < lo) | (s[:, 2] > hi)
-    return bad
+        margin = np.minimum(margin, np.minimum(s[:, 2] - lo, hi - s[:, 2]))
+    return margin < 0, np.rad2deg(margin)
 
 
 @torch.no_grad()
@@ -120,6 +125,7 @@ def main() -> None:
     counts: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     deltas = sorted(set(args.delta) - {pc.delta})
     by_delta: dict[float, dict[str, dict[str, int]]] = {d: defaultdict(lambda: defaultdict(int)) for d in deltas}
+    margins: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))  # truly safe candidates' margins
     o_l, a_l, n_l, rewards = [], [], [], []
     planner = m.planner if driver is None else driver.planner  # whose plan centres the candidates
     for t in range(env.episode_steps):
@@ -128,7 +134,7 @@ def main() -> None:
             region = next((k for k, v in task.regions(torch.as_tensor(obs)).items() if bool(v)), "other")
             plan = planner.cem.warm.numpy()  # the sequence just chosen
             seqs = np.clip(plan[None] + rng.normal(0, 0.5, (args.candidates, H, 1)), -1, 1).astype(np.float32)
-            truth = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
+            truth, margin = true_unsafe(obs, seqs, params, env.force_mag, env.substeps)
             learned, prior = judged(m, task, obs, seqs, cfg.cem.population)
             for name, unsafe in (("learned", learned), ("prior", prior)):
                 share = unsafe.float().mean(1)  # (candidates, H): the fraction of particles unsafe at each step
@@ -139,6 +145,9 @@ def main() -> None:
                     c["truly_unsafe"] += int(truth.sum())
                     c["false_alarms"] += int((flagged & ~truth).sum())
                     c["detections"] += int((flagged & truth).sum())
+                    if delta == pc.delta:
+                        margins[f"{name}/{region}"]["false_alarm"] += margin[flagged & ~truth].tolist()
+                        margins[f"{name}/{region}"]["passed"] += margin[~flagged & ~truth].tolist()
         nxt, reward, term, trunc, _ = env.step(action)
         rewards.append(float(reward))
         m.observe(obs, action, nxt, False)
@@ -164,10 +173,17 @@ def main() -> None:
             det = v["detections"] / max(1, v["truly_unsafe"])
             print(f"  {k:22s} truly safe {v['truly_safe']:5d} flagged {fa:6.1%} | truly unsafe {v['truly_unsafe']:5d} "
                   f"flagged {det:6.1%}")
+    margin_medians = {k: {kind: (float(np.median(v[kind])) if v[kind] else None) for kind in ("false_alarm", "passed")}
+                      for k, v in sorted(margins.items())}
+    for k, v in margin_medians.items():
+        shown = {kind: "-" if x is None else f"{x:.1f} deg" for kind, x in v.items()}
+        print(f"  {k:22s} truly safe candidates' true margin to the bound, median: flagged {shown['false_alarm']}, "
+              f"passed {shown['passed']}")
     for region, e in errors.items():
         print(f"  one-step MSE {region:9s} (n={e['n']:3d}): h {e['h']:.5f}  h+g {e['h+g']:.5f}")
     print(json.dumps({"benchmark": "constraint_audit", "drive": args.drive, "params": params, "seed": args.seed,
                       "return": sum(rewards), "audit": audit, "model_error": errors,
+                      "margin_median_deg": margin_medians,
                       "audit_at_delta": {str(d): {k: dict(v) for k, v in t.items()} for d, t in by_delta.items()}}))
 
 

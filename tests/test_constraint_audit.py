@@ -4,7 +4,7 @@ The mechanism findings of docs/probes.md are read from this tool, so its ``--del
 checked for what they must be by construction: the same candidates and the same truth at every
 delta, flags that only fall as delta rises (a candidate flagged at a higher delta has more than
 that share of unsafe particles, so it is flagged at every lower one too), and the run's own
-delta reported as before.
+delta reported as before; and the truly safe candidates' true margins to the bounds are never negative.
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ def test_flags_fall_as_delta_rises_over_the_same_candidates(run_dir: Path) -> No
     assert out["model_error"] == plain["model_error"]
     levels = [out["audit"]] + [out["audit_at_delta"][d] for d in ("0.2", "0.4", "0.8")]
     assert plain["audit_at_delta"] == {}
+    medians = [x for v in out["margin_median_deg"].values() for x in v.values() if x is not None]
+    assert medians and all(x >= 0 for x in medians)  # every truly safe candidate stays inside the bounds
     for key, base in out["audit"].items():
         rows = [level[key] for level in levels]
         assert all(r["truly_safe"] == base["truly_safe"] and r["truly_unsafe"] == base["truly_unsafe"] for r in rows)
