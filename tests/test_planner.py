@@ -79,16 +79,33 @@ def test_unconstrained_mpc_cuts_through_the_unsafe_set():
     assert PointTask().unsafe(path).any()
 
 
-def test_prior_constraint_alone_also_keeps_out():
+def _drive_prior_only(prior_steps: int) -> torch.Tensor:
+    """The path when only the prior constraint is on and it judges the first ``prior_steps`` plans
+    (the ``with_prior`` flag CASRL's ``planner.prior_constraint_until`` sets)."""
     task = PointTask()
     cfg = PlannerConfig(horizon=15, particles=1, cvar_alpha=1.0, action_cost=0.0, dtype="float32",
                         learned_constraint=False, prior_constraint=True)
     planner = MPCPlanner(task, CEMConfig(population=300, elites=30, iterations=5), cfg,
                          torch.Generator().manual_seed(0), members=1, device=torch.device("cpu"))
     s = torch.zeros(2)
-    for _ in range(30):
-        s = s + 0.1 * planner.plan(s, exact_step, with_prior=True)
-        assert not task.unsafe(s)
+    path = [s]
+    for step in range(30):
+        s = s + 0.1 * planner.plan(s, exact_step, with_prior=step < prior_steps)
+        path.append(s)
+    return torch.stack(path)
+
+
+def test_prior_constraint_alone_also_keeps_out():
+    path = _drive_prior_only(prior_steps=30)
+    assert not PointTask().unsafe(path).any()
+    assert torch.linalg.norm(path[-1] - GOAL) < 0.15
+
+
+def test_the_prior_flag_is_what_keeps_it_out():
+    # the same planner, its prior constraint switched off from the first plan (prior_constraint_until: 0):
+    # the straight line crosses the obstacle, so a test that compares plans with the flag on and off
+    # can tell them apart wherever the prior constraint binds
+    assert PointTask().unsafe(_drive_prior_only(prior_steps=0)).any()
 
 
 def _member_offset_step(layout: ParticleLayout):

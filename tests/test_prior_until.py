@@ -64,8 +64,9 @@ def test_its_ends_are_the_paper_and_the_no_prior_ablation_bit_for_bit() -> None:
     flags, off_at_once, _ = _adaptive_episodes(**{"planner.prior_constraint_until": 0})
     _, no_prior, _ = _adaptive_episodes(**{"planner.prior_constraint": False})
     assert flags == [False] * 2 * STEPS and np.array_equal(off_at_once, no_prior)
-    # whether the prior constraint changes a plan when it is on is test_planner's
-    # test_prior_constraint_alone_also_keeps_out; here it never binds (h after two tiny T_pre episodes)
+    # here the prior constraint never binds (h after two tiny T_pre episodes), so these equalities say only
+    # that the setting reaches nothing but the flag; that the flag changes plans where the prior constraint
+    # binds is test_planner's test_the_prior_flag_is_what_keeps_it_out
 
 
 def test_it_is_refused_where_there_is_no_prior_constraint_to_limit() -> None:
