@@ -74,6 +74,19 @@ def test_a_cell_alone_gives_the_numbers_it_gives_in_the_batch(adapted):
         assert math.isclose(a["metrics"]["return"], b["metrics"]["return"], rel_tol=1e-6, abs_tol=1e-9)
 
 
+def test_cells_at_different_steps_of_their_episodes_are_refused(adapted):
+    # one prior flag serves every cell's plan, read from the episodes' common step count
+    method, plans, cfg = adapted
+    envs = _envs(cfg, 2)
+    obs = np.stack([e.reset(seed=p.env_seed, options={"params": p.params})[0] for e, p in zip(envs, plans[:2])])
+    cells = method.lockstep_cells([_seed(3, 3, p.index) for p in plans[:2]])
+    action = method.act_many(cells, obs, "eval")
+    next_obs = envs[0].step(action[0])[0]
+    method.observe_cell(cells[0], obs[0], action[0], next_obs, False)  # the second cell has not stepped
+    with pytest.raises(AssertionError, match="different steps"):
+        method.act_many(cells, np.stack([next_obs, obs[1]]), "eval")
+
+
 @pytest.fixture(scope="module")
 def lockstep_run():
     sink, store = ListSink(), MemoryCheckpointStore()

@@ -287,10 +287,15 @@ class ModelBasedMethod(ContextRecorder, Method):
     def act_many(self, cells: list[LockstepCell], obs: np.ndarray, phase: str) -> np.ndarray:
         if phase == "pretrain":
             raise ValueError("lockstep is for evaluation episodes")
+        seen_by_cell = set()
+        for cell in cells:
+            with self.as_cell(cell):
+                seen_by_cell.add(self.transitions_seen())
+        if len(seen_by_cell) != 1:  # one prior flag serves every cell's plan only at one step of their episodes
+            raise AssertionError(f"lockstep cells are at different steps of their episodes: {sorted(seen_by_cell)}")
+        (seen,) = seen_by_cell
         with torch.no_grad():
             step = self.lockstep_step(cells)
-        with self.as_cell(cells[0]):  # lockstep cells are at the same step of their episodes
-            seen = self.transitions_seen()
         actions = self.planner.plan_many(torch.as_tensor(np.asarray(obs)), step, self.plans_with_prior(seen),
                                          [c.cem for c in cells])
         return actions.cpu().numpy().astype(np.float32)
