@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from service.results.cache import MetricCache  # noqa: E402
-from service.results.experiment_refs import open_experiment  # noqa: E402
+from service.results.experiment_refs import open_or_exit  # noqa: E402
 from service.results.ceiling import FEASIBLE_MIN  # noqa: E402
 from service.results.jobs import column_rows, read_columns  # noqa: E402
 
@@ -40,7 +40,7 @@ def ratios(export: Path, method: str, feasible_min: float) -> dict[str, dict[int
     throwaway store and read as the API reads it.
     """
     with tempfile.TemporaryDirectory() as scratch:
-        db, exp = open_experiment(str(export), None, Path(scratch))
+        db, (exp,) = open_or_exit([str(export)], None, Path(scratch))
         with db.read() as s:
             jobs, snap = read_columns(s, MetricCache(), exp, [KEY], feasible_min)
         db.engine.dispose()

@@ -13,8 +13,10 @@ returns over the feasible episodes of each seed, read against that experiment's 
 oracle jobs), and each is compared by the paired t-test over the seeds both finished.
 ``--base-method`` reads another method in BASE (CASRL against PETS at the same seeds, say).
 The last line is JSON, with the decision rule of docs/probes.md applied: adopt when the
-paired normalized evaluation return is higher at p < alpha over >= 3 seeds and the
-variant's evaluation violation rate is <= max-violation.
+paired normalized evaluation return is higher at p < alpha over >= min-seeds seeds (3, the
+probes' rule; a study's rule may ask for all five) and the variant's mean evaluation violation
+rate is <= max-violation (and, when given, its mean adaptive violation rate <= max-adapt-violation).
+Fewer seeds than that decide nothing, whatever the p-value: the decision is then false.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 
 from service.core.db import Database
 from service.results.cache import MetricCache
-from service.results.experiment_refs import open_experiments
+from service.results.experiment_refs import open_or_exit
 from service.results.significance import paired
 from service.results.summary import seed_stats
 
@@ -52,6 +54,29 @@ def per_seed(db: Database, experiment_ids: str, method: str) -> dict[str, dict[i
     return pooled
 
 
+def _mean(values: dict[int, float | None]) -> float | None:
+    present = [v for v in values.values() if v is not None]
+    return sum(present) / len(present) if present else None
+
+
+def decide(out: dict[str, Any], variant: dict[str, dict[int, float | None]], alpha: float, min_seeds: int,
+           max_violation: float, max_adapt_violation: float | None) -> dict[str, Any]:
+    """The rule applied to the paired test in ``out``, with each of its conditions, so a reader sees which one failed."""
+    n = out["normalized_return"]
+    eval_vio, adapt_vio = _mean(variant["eval_violation_rate"]), _mean(variant["violation_rate"])
+    checks = {
+        f"paired seeds >= {min_seeds}": n["n"] >= min_seeds,
+        f"higher at p < {alpha}": n["difference"] is not None and n["difference"] > 0 and n["p"] is not None and n["p"] < alpha,
+        f"mean eval violation rate <= {max_violation}": eval_vio is not None and eval_vio <= max_violation,
+    }
+    if max_adapt_violation is not None:
+        checks[f"mean adaptive violation rate <= {max_adapt_violation}"] = (
+            adapt_vio is not None and adapt_vio <= max_adapt_violation)
+    return {"rule": "paired normalized eval return: " + "; ".join(checks), "checks": checks,
+            "variant_eval_violation_rate": eval_vio, "variant_adapt_violation_rate": adapt_vio,
+            "adopt_as_candidate": all(checks.values())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("base")
@@ -60,15 +85,14 @@ def main() -> None:
     ap.add_argument("--base-method", help="the method read in BASE (default: --method)")
     ap.add_argument("--database-url")
     ap.add_argument("--alpha", type=float, default=0.1)
-    ap.add_argument("--max-violation", type=float, default=0.02)
+    ap.add_argument("--max-violation", type=float, default=0.02, help="the variant's mean evaluation violation rate")
+    ap.add_argument("--max-adapt-violation", type=float, help="the variant's mean adaptive violation rate (unchecked if unset)")
+    ap.add_argument("--min-seeds", type=int, default=3, help="paired seeds the decision needs")
     args = ap.parse_args()
     base_method = args.base_method or args.method
     base_refs, variant_refs = args.base.split(","), args.variant.split(",")
     with tempfile.TemporaryDirectory() as scratch:
-        try:
-            db, ids = open_experiments(base_refs + variant_refs, args.database_url, Path(scratch))
-        except ValueError as exc:
-            raise SystemExit(str(exc)) from None
+        db, ids = open_or_exit(base_refs + variant_refs, args.database_url, Path(scratch))
         base_ids, variant_ids = ",".join(ids[:len(base_refs)]), ",".join(ids[len(base_refs):])
         a, b = per_seed(db, variant_ids, args.method), per_seed(db, base_ids, base_method)
         db.engine.dispose()
@@ -77,12 +101,7 @@ def main() -> None:
         test = paired(a[name], b[name]).as_dict()
         out[name] = {"variant_by_seed": a[name], "base_by_seed": b[name], **test}
         print(f"{name:24s} n={test['n']} variant-base={test['difference']} [{test['ci_low']}, {test['ci_high']}] p={test['p']}")
-    n = out["normalized_return"]
-    vio = [v for v in a["eval_violation_rate"].values() if v is not None]
-    adopt = bool(n["n"] >= 3 and n["difference"] is not None and n["difference"] > 0 and n["p"] is not None
-                 and n["p"] < args.alpha and vio and sum(vio) / len(vio) <= args.max_violation)
-    out["decision"] = {"rule": f"paired normalized eval return higher at p < {args.alpha} over >= 3 seeds, "
-                       f"variant mean eval violation rate <= {args.max_violation}", "adopt_as_candidate": adopt}
+    out["decision"] = decide(out, a, args.alpha, args.min_seeds, args.max_violation, args.max_adapt_violation)
     print(json.dumps(out, default=str))
 
 

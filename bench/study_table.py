@@ -50,7 +50,7 @@ from service.results.jobs import column_rows, episode_matrix, read_columns  # no
 from service.results.significance import paired  # noqa: E402
 from service.results.summary import seed_stats  # noqa: E402
 from service.results.summary_table import cell  # noqa: E402
-from service.results.experiment_refs import open_experiment  # noqa: E402
+from service.results.experiment_refs import open_or_exit  # noqa: E402
 
 ADAPT_KEYS = [("adapt", "normalized_return"), ("adapt", "mse_safe"), ("adapt", "prior_mse_safe")]
 
@@ -96,10 +96,7 @@ def run_configs(ref: str, methods: list[str]) -> dict[str, set[str]]:
 def read_study(ref: str, database_url: str | None, scratch: Path, methods: list[str],
                windows: list[tuple[int, int]], with_cells: bool) -> Study:
     scratch.mkdir(parents=True, exist_ok=True)
-    try:
-        db, exp = open_experiment(ref, database_url, scratch)
-    except ValueError as exc:
-        raise SystemExit(str(exc)) from None
+    db, (exp,) = open_or_exit([ref], database_url, scratch)
     with db.read() as s:
         stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
     by = {st.group.method: {name: clean(st.by_seed(name)) for name in STATS} for st in stats}

@@ -5,8 +5,9 @@ from __future__ import annotations
 from fastapi import Request
 
 from service.api.context import ServiceContext
+from service.experiments.submit import EXPERIMENT_ID
 
-EXPERIMENT_ID = r"^exp_[0-9a-f]{16}$"
+__all__ = ["EXPERIMENT_ID", "JOB_ID", "ctx", "served_queues"]
 JOB_ID = r"^job_[0-9a-f]{24}$"
 
 

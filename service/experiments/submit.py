@@ -25,6 +25,10 @@ class IdempotencyConflict(Exception):
     """The Idempotency-Key was used before with a different spec."""
 
 
+#: what :func:`new_experiment_id` makes (the routes' path pattern, and how a reader tells an id from a path)
+EXPERIMENT_ID = r"^exp_[0-9a-f]{16}$"
+
+
 def new_experiment_id() -> str:
     return "exp_" + uuid.uuid4().hex[:16]
 

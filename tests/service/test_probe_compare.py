@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,10 +33,10 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, str]
     return url, {arm: import_export(db, PROBES / arm).experiment_id for arm in ARMS}
 
 
-def compare(url: str | None, base: str, variant: str) -> tuple[int, dict]:
+def compare(url: str | None, base: str, variant: str, *extra: str) -> tuple[int, dict]:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     store = ["--database-url", url] if url else []
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "probe_compare.py"), base, variant, *store],
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "probe_compare.py"), base, variant, *store, *extra],
                          capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     last = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr.strip().splitlines()[-1]
     return out.returncode, (json.loads(last) if out.returncode == 0 else {"error": last})
@@ -85,3 +86,36 @@ def test_folders_and_ids_are_not_mixed(store: tuple[str, dict[str, str]]) -> Non
 def test_a_missing_folder_is_named() -> None:
     rc, out = compare(None, str(PROBES / "b3-defualt"), str(PROBES / "b3-replay-pretrain"))
     assert rc != 0 and "no such export folder" in out["error"] and "b3-defualt" in out["error"], out
+
+
+def test_a_missing_folder_without_a_slash_is_named_not_read_as_an_id() -> None:
+    rc, out = compare(None, "b3-defualt", str(PROBES / "b3-replay-pretrain"))
+    assert rc != 0 and "no such export folder" in out["error"] and "b3-defualt" in out["error"], out
+
+
+def test_an_empty_reference_is_named() -> None:
+    rc, out = compare(None, f"{PROBES / 'b3-default'},", str(PROBES / "b3-replay-pretrain"))
+    assert rc != 0 and "empty experiment reference" in out["error"], out
+
+
+def test_two_folders_of_one_experiment_are_refused(tmp_path: Path) -> None:
+    # an older and a newer export of one study would merge into one experiment and compare it with itself
+    copy = tmp_path / "b3-default-again"
+    shutil.copytree(PROBES / "b3-default", copy)
+    rc, out = compare(None, str(PROBES / "b3-default"), str(copy))
+    assert rc != 0 and "different folders hold one experiment" in out["error"], out
+
+
+def test_the_decision_names_each_condition_and_a_study_rule_can_ask_for_more(store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc, probe = compare(url, ids["b3-default"], ids["b3-replay-pretrain"])
+    rc_strict, strict = compare(url, ids["b3-default"], ids["b3-replay-pretrain"], "--min-seeds", "6",
+                                "--max-adapt-violation", "0")
+    assert rc == rc_strict == 0, (probe, strict)
+    assert probe["decision"]["adopt_as_candidate"] and all(probe["decision"]["checks"].values())
+    checks = strict["decision"]["checks"]
+    assert not strict["decision"]["adopt_as_candidate"]
+    assert checks["paired seeds >= 6"] is False and checks["higher at p < 0.1"] is True
+    # batch 3's H1 arm had unsafe adaptive steps, so a zero bound fails on them, and only there
+    assert strict["decision"]["variant_adapt_violation_rate"] > 0
+    assert checks["mean adaptive violation rate <= 0.0"] is False
