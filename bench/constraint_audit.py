@@ -45,14 +45,17 @@ import torch
 from casrl import RunSpec
 from casrl.buffer import Episode
 from casrl.checkpoint import DirectoryCheckpointStore, load_latest
+from casrl.config import Config
 from casrl.envs.cartpole_swingup import rk4_step
+from casrl.envs.task import TaskSpec
+from casrl.methods.casrl import CASRL
 from casrl.methods.oracle import Oracle
 from casrl.planning.rollout import sample_trajectories
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
 
 
-def load(run_dir: Path):
+def load(run_dir: Path) -> tuple[RunSpec, Config, TaskSpec, CASRL, int]:
     meta = json.loads((run_dir / "config.json").read_text())
     spec = RunSpec.model_validate(meta["spec"])
     cfg = resolve_config(spec)
@@ -79,7 +82,7 @@ def true_unsafe(obs: np.ndarray, seqs: np.ndarray, params: dict[str, float], for
 
 
 @torch.no_grad()
-def judged(m, task, obs: np.ndarray, seqs: np.ndarray, population: int) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+def judged(m: CASRL, task: TaskSpec, obs: np.ndarray, seqs: np.ndarray, population: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The learned and prior rollouts' unsafe flags ``(N, particles, H)`` for all ``N`` candidates.
 
     The candidates go through in chunks of the run's CEM population: without common random
@@ -107,6 +110,8 @@ def main() -> None:
     ap.add_argument("--drive", choices=("self", "oracle"), default="self",
                     help="whose actions step the episode and centre the candidates: the run's planner or the oracle's")
     args = ap.parse_args()
+    if bad := [d for d in args.delta if not 0.0 <= d < 1.0]:
+        ap.error(f"--delta {bad}: a risk level is a share of particles in [0, 1)")
     torch.set_num_threads(1)
     spec, cfg, task, m, done = load(args.run_dir)
     if spec.env != "cartpole" or not hasattr(m, "learned_step"):

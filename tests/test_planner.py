@@ -105,7 +105,9 @@ def test_the_prior_flag_is_what_keeps_it_out():
     # the same planner, its prior constraint switched off from the first plan (prior_constraint_until: 0):
     # the straight line crosses the obstacle, so a test that compares plans with the flag on and off
     # can tell them apart wherever the prior constraint binds
-    assert PointTask().unsafe(_drive_prior_only(prior_steps=0)).any()
+    off = _drive_prior_only(prior_steps=0)
+    assert PointTask().unsafe(off).any()
+    assert torch.equal(off, _drive(constrained=False))  # off means absent: the unconstrained planner's very path
 
 
 def _member_offset_step(layout: ParticleLayout):

@@ -287,7 +287,7 @@ class ModelBasedMethod(ContextRecorder, Method):
     def act_many(self, cells: list[LockstepCell], obs: np.ndarray, phase: str) -> np.ndarray:
         if phase == "pretrain":
             raise ValueError("lockstep is for evaluation episodes")
-        seen_by_cell = set()
+        seen_by_cell: set[int] = set()
         for cell in cells:
             with self.as_cell(cell):
                 seen_by_cell.add(self.transitions_seen())
