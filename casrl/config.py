@@ -71,12 +71,18 @@ class EnsembleConfig(Section):
 
 
 class ANPConfig(Section):
-    added_later = frozenset({"input_clip", "evidence_gate", "replay_pretrain_pinned"})
+    added_later = frozenset({"input_clip", "evidence_gate", "replay_pretrain_pinned", "validation_gate"})
 
     @model_validator(mode="after")
     def _heads_divide(self) -> ANPConfig:
         if self.det_dim % self.heads or self.latent_dim % self.heads:
             raise ValueError(f"anp.heads ({self.heads}) must divide anp.det_dim ({self.det_dim}) and anp.latent_dim ({self.latent_dim})")
+        return self
+
+    @model_validator(mode="after")
+    def _one_gate(self) -> ANPConfig:
+        if self.evidence_gate and self.validation_gate:
+            raise ValueError("anp.evidence_gate and anp.validation_gate both scale g's residual; choose one")
         return self
 
     @model_validator(mode="after")
@@ -120,6 +126,12 @@ class ANPConfig(Section):
         False, description="scale g's mean residual by w = max(0, 1 - r_pre / r_ctx), where r_ctx is the mean squared "
         "residual of h on the current episode's context and r_pre the same on T_pre (1 with an empty context): g "
         "corrects h only as far as the episode shows h to be wrong (a deviation; docs/probes.md, batch 8)"
+    )
+    validation_gate: bool = Field(
+        False, description="scale g's mean residual by w = clip(sum y.mu / sum mu.mu, 0, 1) over the episode's context "
+        "so far, where mu is g's prediction of each context transition from the transitions before it and y is h's "
+        "residual there (1 before any): the least-squares share of g's correction that its held-out predictions in "
+        "this episode earned (a deviation; docs/probes.md, batch 16)"
     )
 
 

@@ -31,11 +31,11 @@ def _spec(method: str = "casrl", **over) -> RunSpec:
     return RunSpec(env="cartpole", method=method, seed=3, preset="study", overrides={**TINY, **over}, threads=1)
 
 
-@pytest.fixture(scope="module", params=["casrl", "pets", "casrl+evidence_gate"])
+@pytest.fixture(scope="module", params=["casrl", "pets", "casrl+evidence_gate", "casrl+validation_gate"])
 def adapted(request):
-    """A method after pre-training and adaptation, with its evaluation plans (the gate weighs each cell's own context)."""
+    """A method after pre-training and adaptation, with its evaluation plans (a gate weighs each cell's own context)."""
     method_name, _, gate = request.param.partition("+")
-    spec = _spec(method_name, **{"eval.lockstep": True}, **({"anp.evidence_gate": True} if gate else {}))
+    spec = _spec(method_name, **{"eval.lockstep": True}, **({f"anp.{gate}": True} if gate else {}))
     method, cfg, schedule, _ = trained(spec)
     return method, [p for p in schedule if p.phase == "eval"], cfg
 

@@ -159,8 +159,57 @@ class CASRL(ModelBasedMethod):
         w = self._shrink((row[t] - row[lo]) / count.clamp_min(1))
         return torch.where(count > 0, w, torch.ones_like(w)).float()
 
+    # ---- anp.validation_gate --------------------------------------------------------
+    @torch.no_grad()
+    def causal_means(self, x: torch.Tensor, y: torch.Tensor, n: int, targets: torch.Tensor | None = None) -> torch.Tensor:
+        """g's mean residual at transitions ``targets`` (default: all) of one episode's ``x, y``, each
+        predicted from the causal context [t-n, t) with z at its prior mean: a held-out prediction,
+        since g never attends to the transition it predicts."""
+        T = x.shape[0]
+        rows = torch.arange(T) if targets is None else targets
+        idx = torch.arange(T)
+        mask = (idx[None, :] < rows[:, None]) & (idx[None, :] >= rows[:, None] - n)  # (targets, T context)
+        k = rows.shape[0]
+        xs = x.to(self.device)
+        ctx = self.g.encode(xs[None].expand(k, -1, -1), y.to(self.device)[None].expand(k, -1, -1), mask.to(self.device))
+        mean, _ = self.g.decode(ctx, xs[rows][:, None], ctx.prior_mu[:, None])
+        return mean[:, 0].float()
+
+    @staticmethod
+    def least_squares_share(yu: torch.Tensor, uu: torch.Tensor) -> torch.Tensor:
+        """w = clip(sum y.mu / sum mu.mu, 0, 1): the scale of g's predictions mu that fits h's residuals y
+        best (1 where g predicted no correction at all, so there is nothing to scale)."""
+        if float(uu) <= float(torch.finfo(torch.float32).tiny):
+            return torch.ones(())
+        return (yu / uu).clamp(0.0, 1.0).float()
+
+    def causal_validation_weights(self, y: torch.Tensor, mean: torch.Tensor, n: int) -> torch.Tensor:
+        """The validation gate's weight at every transition t of an episode: the share fitted on [t-n, t)
+        from :meth:`causal_means`' held-out predictions ``mean`` (1 at t = 0)."""
+        yu = torch.cat([y.new_zeros(1, dtype=torch.float64), (y.double() * mean.double().cpu()).sum(1).cumsum(0)])
+        uu = torch.cat([y.new_zeros(1, dtype=torch.float64), mean.double().cpu().pow(2).sum(1).cumsum(0)])
+        t = torch.arange(y.shape[0])
+        lo = (t - n).clamp_min(0)
+        return torch.stack([self.least_squares_share(yu[i] - yu[j], uu[i] - uu[j]) for i, j in zip(t.tolist(), lo.tolist())])
+
+    def validation_weight(self) -> torch.Tensor:
+        """The validation gate's weight for the current context: each new transition is predicted once,
+        when a control step first needs it (g and h do not change within an episode)."""
+        n = self.cfg.planner.context_size
+        if self.context_xy(n) is None:
+            return torch.ones(())
+        x, y = self._ctx_x, self._ctx_y
+        done = self._ctx_vyu.shape[0]
+        if done < x.shape[0]:
+            mu = self.causal_means(x, y, n, torch.arange(done, x.shape[0])).double().cpu()
+            self._ctx_vyu = torch.cat([self._ctx_vyu, (y[done:].double().cpu() * mu).sum(1)])
+            self._ctx_vuu = torch.cat([self._ctx_vuu, mu.pow(2).sum(1)])
+        return self.least_squares_share(self._ctx_vyu[-n:].sum(), self._ctx_vuu[-n:].sum())
+
     def gate_now(self) -> torch.Tensor | None:
-        """The gate's weight for the current context, or None when the gate is off."""
+        """The gate's weight for the current context, or None when no gate is on."""
+        if self.cfg.anp.validation_gate:
+            return self.validation_weight()
         if not self.cfg.anp.evidence_gate:
             return None
         recent = self.context_xy(self.cfg.planner.context_size)
@@ -172,6 +221,9 @@ class CASRL(ModelBasedMethod):
         # g's inputs and targets of the episode's transitions so far (see context_xy)
         self._ctx_x: torch.Tensor | None = None
         self._ctx_y: torch.Tensor | None = None
+        # anp.validation_gate: y.mu and mu.mu of each context transition's held-out prediction
+        self._ctx_vyu = torch.zeros(0, dtype=torch.float64)
+        self._ctx_vuu = torch.zeros(0, dtype=torch.float64)
 
     def context_xy(self, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
         """g's inputs and targets of the episode's last ``n`` transitions, or None before the first.
@@ -431,6 +483,10 @@ class CASRL(ModelBasedMethod):
         if self.cfg.anp.evidence_gate:  # how much of g the gate let through, over the episode's causal contexts
             _, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
             out["evidence_w"] = float(self.causal_evidence_weights(y, max(1, self.cfg.planner.context_size)).mean())
+        if self.cfg.anp.validation_gate:
+            x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+            n = max(1, self.cfg.planner.context_size)
+            out["validation_w"] = float(self.causal_validation_weights(y, self.causal_means(x, y, n), n).mean())
         return out
 
     @torch.no_grad()
@@ -438,17 +494,14 @@ class CASRL(ModelBasedMethod):
         """h + g with a causal context: predicting transition t sees transitions [t-n, t) only."""
         if not self.g_ready:
             return self.h_prediction_errors(episode)
-        T = len(episode)
         x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
         n = max(1, self.cfg.planner.context_size)
-        idx = torch.arange(T)
-        mask = (idx[None, :] < idx[:, None]) & (idx[None, :] >= idx[:, None] - n)  # (T targets, T context)
-        xs = x.to(self.device)
-        ctx = self.g.encode(xs[None].expand(T, -1, -1), y.to(self.device)[None].expand(T, -1, -1), mask.to(self.device))
-        mean, _ = self.g.decode(ctx, xs[:, None], ctx.prior_mu[:, None])
-        resid = mean[:, 0].float()
-        if self.cfg.anp.evidence_gate:  # score the model the planner rolls out: g's mean as gated by the same context
+        resid = self.causal_means(x, y, n)
+        # score the model the planner rolls out: g's mean as gated by the same context
+        if self.cfg.anp.evidence_gate:
             resid = resid * self.causal_evidence_weights(y, n)[:, None].to(resid)
+        if self.cfg.anp.validation_gate:
+            resid = resid * self.causal_validation_weights(y, resid, n)[:, None].to(resid)
         pred = self.h_mean_next(episode.obs, episode.act) + resid * self.h.out_norm.std
         return masked_mse(pred.cpu(), episode.next_obs, episode.unsafe)
 
