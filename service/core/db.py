@@ -254,7 +254,7 @@ def patiently(
     retrying = tenacity.Retrying(
         retry=tenacity.retry_if_exception(retry_on),
         stop=stop,
-        wait=tenacity.wait_exponential_jitter(initial=0.2, max=max_wait_s, jitter=0.2),
+        wait=tenacity.wait_exponential_jitter(multiplier=0.2, max=max_wait_s, jitter=0.2),
         before_sleep=_OutageLog(what, logger, within_s),
         reraise=True,
     )
