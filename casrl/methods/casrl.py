@@ -23,6 +23,15 @@ from casrl.models.anp import ANP, ANPContext, PlanningDecoder
 from casrl.planning.rollout import JointStep, StepFn
 
 
+def causal_window_sums(values: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For every t of a ``(T,)`` float64 sequence, the sum of ``values`` over [t-n, t) and how many
+    there are: what a gate fitted on the causal context of each transition reads."""
+    row = torch.cat([values.new_zeros(1), values.cumsum(0)])
+    t = torch.arange(values.shape[0])
+    lo = (t - n).clamp_min(0)
+    return row[t] - row[lo], (t - lo).double()
+
+
 class CASRL(ModelBasedMethod):
     name = "casrl"
     learned_latent = True
@@ -152,11 +161,8 @@ class CASRL(ModelBasedMethod):
 
     def causal_evidence_weights(self, y: torch.Tensor, n: int) -> torch.Tensor:
         """:meth:`evidence_weight` for every transition t of an episode with the causal context [t-n, t)."""
-        row = torch.cat([y.new_zeros(1), y.pow(2).mean(1).double().cumsum(0)])
-        t = torch.arange(y.shape[0])
-        lo = (t - n).clamp_min(0)
-        count = (t - lo).double()
-        w = self._shrink((row[t] - row[lo]) / count.clamp_min(1))
+        total, count = causal_window_sums(y.pow(2).mean(1).double(), n)
+        w = self._shrink(total / count.clamp_min(1))
         return torch.where(count > 0, w, torch.ones_like(w)).float()
 
     # ---- anp.validation_gate --------------------------------------------------------
@@ -177,20 +183,18 @@ class CASRL(ModelBasedMethod):
 
     @staticmethod
     def least_squares_share(yu: torch.Tensor, uu: torch.Tensor) -> torch.Tensor:
-        """w = clip(sum y.mu / sum mu.mu, 0, 1): the scale of g's predictions mu that fits h's residuals y
-        best (1 where g predicted no correction at all, so there is nothing to scale)."""
-        if float(uu) <= float(torch.finfo(torch.float32).tiny):
-            return torch.ones(())
-        return (yu / uu).clamp(0.0, 1.0).float()
+        """w = clip(sum y.mu / sum mu.mu, 0, 1), elementwise over the sums given: the scale of g's predictions
+        mu that fits h's residuals y best (1 where g predicted no correction at all, so there is nothing to scale)."""
+        tiny = torch.finfo(torch.float32).tiny
+        return torch.where(uu > tiny, (yu / uu.clamp_min(tiny)).clamp(0.0, 1.0), torch.ones_like(yu)).float()
 
     def causal_validation_weights(self, y: torch.Tensor, mean: torch.Tensor, n: int) -> torch.Tensor:
         """The validation gate's weight at every transition t of an episode: the share fitted on [t-n, t)
         from :meth:`causal_means`' held-out predictions ``mean`` (1 at t = 0)."""
-        yu = torch.cat([y.new_zeros(1, dtype=torch.float64), (y.double() * mean.double().cpu()).sum(1).cumsum(0)])
-        uu = torch.cat([y.new_zeros(1, dtype=torch.float64), mean.double().cpu().pow(2).sum(1).cumsum(0)])
-        t = torch.arange(y.shape[0])
-        lo = (t - n).clamp_min(0)
-        return torch.stack([self.least_squares_share(yu[i] - yu[j], uu[i] - uu[j]) for i, j in zip(t.tolist(), lo.tolist())])
+        mu = mean.double().cpu()
+        yu, _ = causal_window_sums((y.double() * mu).sum(1), n)
+        uu, _ = causal_window_sums(mu.pow(2).sum(1), n)
+        return self.least_squares_share(yu, uu)
 
     def validation_weight(self) -> torch.Tensor:
         """The validation gate's weight for the current context: each new transition is predicted once,
