@@ -130,3 +130,39 @@ def test_one_gate_at_a_time():
 def test_the_gate_off_leaves_the_configuration_as_before():
     spec = RunSpec(env="cartpole", method="casrl", seed=0, preset="study")
     assert "validation_gate" not in resolve_config(spec).model_dump(mode="json")["anp"]
+
+
+def test_an_episode_is_encoded_once_per_g_and_forgotten_when_g_trains(gated):
+    # the run scores an episode, then reads the gate's weight on it: one T x T encoding serves both
+    method, episode = gated
+    calls = []
+    encode = method.causal_means
+
+    def counted(*args, **kwargs):
+        calls.append(args[2])
+        return encode(*args, **kwargs)
+
+    method.causal_means = counted
+    try:
+        fresh = Episode(episode.obs.clone(), episode.act.clone(), episode.next_obs.clone(), episode.unsafe.clone())
+        scored = method.prediction_errors(fresh)
+        weight = method.component_errors(fresh)["validation_w"]
+        assert len(calls) == 1
+        x, y = method.g_xy(fresh.obs, fresh.act, fresh.next_obs)
+        n = max(1, method.cfg.planner.context_size)
+        means = encode(x, y, n)
+        assert weight == pytest.approx(float(method.causal_validation_weights(y, means, n).mean()), abs=0)
+        state = {k: v.clone() for k, v in method.g.state_dict().items()}
+        opt = method.g_opt.state_dict()
+        try:
+            method.train_g(method.replay.episodes, 1)
+            method.prediction_errors(fresh)
+            assert len(calls) == 2  # g changed: the episode is encoded again, with the new g
+        finally:
+            method.g.load_state_dict(state)
+            method.g_opt.load_state_dict(opt)
+            method._episode_means_memo = None
+        again = method.prediction_errors(fresh)  # the same g gives the same numbers (NaN: no unsafe transition)
+        torch.testing.assert_close(torch.tensor(again), torch.tensor(scored), rtol=0, atol=0, equal_nan=True)
+    finally:
+        del method.causal_means

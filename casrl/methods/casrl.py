@@ -59,6 +59,8 @@ class CASRL(ModelBasedMethod):
         self.replay = EpisodicReplay(ac.replay_episodes)
         self.g_ready = False
         self._r_pre: torch.Tensor | None = None  # anp.evidence_gate's reference, derived from h and T_pre on demand
+        # the last episode scored and its (x, y, n, causal means): see episode_causal_means
+        self._episode_means_memo: tuple[Episode, tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]] | None = None
 
     # ---- g's data -----------------------------------------------------------------
     @torch.no_grad()
@@ -114,6 +116,7 @@ class CASRL(ModelBasedMethod):
         if not episodes or updates == 0:
             return {}
         nll = kl = float("nan")
+        self._episode_means_memo = None  # g changes: no earlier episode's causal means hold any more
         for _ in range(updates):
             targets, context_rows = self.g_batch(episodes)
             loss, info = self.g.elbo_loss_sets(targets, context_rows, generator=self.dev_gen)
@@ -456,6 +459,7 @@ class CASRL(ModelBasedMethod):
         """
         info = self.fit_h_on(self.pretrain_data.episodes + self.replay.episodes)
         self._r_pre = None  # the gate's reference belongs to the h it was computed for
+        self._episode_means_memo = None  # and y is h's residual
         for e in self.replay.episodes:
             self._cache_xy(e)
         return info
@@ -488,9 +492,21 @@ class CASRL(ModelBasedMethod):
             _, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
             out["evidence_w"] = float(self.causal_evidence_weights(y, max(1, self.cfg.planner.context_size)).mean())
         if self.cfg.anp.validation_gate:
-            x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
-            n = max(1, self.cfg.planner.context_size)
-            out["validation_w"] = float(self.causal_validation_weights(y, self.causal_means(x, y, n), n).mean())
+            _, y, n, mean = self.episode_causal_means(episode)
+            out["validation_w"] = float(self.causal_validation_weights(y, mean, n).mean())
+        return out
+
+    def episode_causal_means(self, episode: Episode) -> tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]:
+        """g's inputs, targets, context length and :meth:`causal_means` for a whole episode, kept for the episode
+        last asked about until g next trains: the run scores an episode (``prediction_errors``) and then reads
+        the gate's weight on it (``component_errors``) with the same g, and the T x T encoding is the costly part."""
+        memo = self._episode_means_memo
+        if memo is not None and memo[0] is episode:
+            return memo[1]
+        x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+        n = max(1, self.cfg.planner.context_size)
+        out = (x, y, n, self.causal_means(x, y, n))
+        self._episode_means_memo = (episode, out)
         return out
 
     @torch.no_grad()
@@ -498,9 +514,7 @@ class CASRL(ModelBasedMethod):
         """h + g with a causal context: predicting transition t sees transitions [t-n, t) only."""
         if not self.g_ready:
             return self.h_prediction_errors(episode)
-        x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
-        n = max(1, self.cfg.planner.context_size)
-        resid = self.causal_means(x, y, n)
+        _, y, n, resid = self.episode_causal_means(episode)
         # score the model the planner rolls out: g's mean as gated by the same context
         if self.cfg.anp.evidence_gate:
             resid = resid * self.causal_evidence_weights(y, n)[:, None].to(resid)
