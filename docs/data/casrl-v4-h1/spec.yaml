@@ -20,9 +20,9 @@ overrides:
 grid:
   mode: grid
   size:
+    c_m: 3
     l: 3
     p_m: 3
-    c_m: 3
   axes: null
   episodes_per_cell: 1
   sample_episodes: null
