@@ -1,7 +1,7 @@
 """Two probe experiments (one variant each) compared by seed, with the service's own statistics.
 
     python bench/probe_compare.py BASE VARIANT [--method casrl] [--base-method pets] [--database-url URL]
-                                  [--alpha 0.1] [--max-violation 0.02]
+                                  [--alpha 0.1] [--max-violation 0.02] [--windows 51-100 ...]
 
 ``BASE`` and ``VARIANT`` are export folders (``casrl export``; they are imported into one
 throwaway store, so a committed batch is compared by one command) or experiment ids in one
@@ -17,6 +17,9 @@ paired normalized evaluation return is higher at p < alpha over >= min-seeds see
 probes' rule; a study's rule may ask for all five) and the variant's mean evaluation violation
 rate is <= max-violation (and, when given, its mean adaptive violation rate <= max-adapt-violation).
 Fewer seeds than that decide nothing, whatever the p-value: the decision is then false.
+``--windows`` adds the same paired test on the normalized adaptive return over each window of
+adaptive episodes (``service.results.windows``, the study table's definition): reported beside the
+decision, never part of it.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from service.results.cache import MetricCache
 from service.results.experiment_refs import open_or_exit
 from service.results.significance import paired
 from service.results.summary import seed_stats
+from service.results.windows import adapt_windows, windows_or_exit
 
 STATS = ("normalized_return", "normalized_final_return", "eval_return", "final_return", "eval_violation_rate",
          "violation_rate")
@@ -51,6 +55,17 @@ def per_seed(db: Database, experiment_ids: str, method: str) -> dict[str, dict[i
             if twice := sorted(set(values) & set(pooled[name])):
                 raise SystemExit(f"{experiment_id}: seeds {twice} are already in the pool; pool batches at disjoint seeds")
             pooled[name].update(values)
+    return pooled
+
+
+def per_seed_windows(db: Database, experiment_ids: str, method: str,
+                     windows: list[tuple[int, int]]) -> dict[str, dict[int, float | None]]:
+    """Each window's normalized adaptive return by seed for ``method``, over one experiment or a pool
+    (:func:`per_seed` has already refused a seed in two of them)."""
+    pooled: dict[str, dict[int, float | None]] = {}
+    for experiment_id in experiment_ids.split(","):
+        for name, values in adapt_windows(db, experiment_id, [method], windows).get(method, {}).items():
+            pooled.setdefault(name, {}).update(values["normalized_return"])
     return pooled
 
 
@@ -88,19 +103,32 @@ def main() -> None:
     ap.add_argument("--max-violation", type=float, default=0.02, help="the variant's mean evaluation violation rate")
     ap.add_argument("--max-adapt-violation", type=float, help="the variant's mean adaptive violation rate (unchecked if unset)")
     ap.add_argument("--min-seeds", type=int, default=3, help="paired seeds the decision needs")
+    ap.add_argument("--windows", nargs="+", default=[], metavar="FIRST-LAST",
+                    help="windows of adaptive episodes (1-based, inclusive) to compare as well, outside the decision")
     args = ap.parse_args()
+    windows = windows_or_exit(args.windows)
     base_method = args.base_method or args.method
     base_refs, variant_refs = args.base.split(","), args.variant.split(",")
     with tempfile.TemporaryDirectory() as scratch:
         db, ids = open_or_exit(base_refs + variant_refs, args.database_url, Path(scratch))
         base_ids, variant_ids = ",".join(ids[:len(base_refs)]), ",".join(ids[len(base_refs):])
         a, b = per_seed(db, variant_ids, args.method), per_seed(db, base_ids, base_method)
+        wa, wb = ((per_seed_windows(db, ids_, m, windows) if windows else {})
+                  for ids_, m in ((variant_ids, args.method), (base_ids, base_method)))
         db.engine.dispose()
     out: dict[str, Any] = {"base": args.base, "variant": args.variant, "method": args.method, "base_method": base_method}
     for name in STATS:
         test = paired(a[name], b[name]).as_dict()
         out[name] = {"variant_by_seed": a[name], "base_by_seed": b[name], **test}
         print(f"{name:24s} n={test['n']} variant-base={test['difference']} [{test['ci_low']}, {test['ci_high']}] p={test['p']}")
+    if windows:
+        out["windows"] = {}
+        for name in wa.keys() | wb.keys():
+            test = paired(wa.get(name, {}), wb.get(name, {})).as_dict()
+            out["windows"][name] = {"variant_by_seed": wa.get(name, {}), "base_by_seed": wb.get(name, {}), **test}
+        for name in sorted(out["windows"], key=lambda w: int(w.split("-")[0])):
+            t = out["windows"][name]
+            print(f"adaptive {name:15s} n={t['n']} variant-base={t['difference']} [{t['ci_low']}, {t['ci_high']}] p={t['p']}")
     out["decision"] = decide(out, a, args.alpha, args.min_seeds, args.max_violation, args.max_adapt_violation)
     print(json.dumps(out, default=str))
 

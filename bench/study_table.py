@@ -44,16 +44,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from service.core.db import Database  # noqa: E402
-from service.results.aggregate import cell_means, row_means, spread  # noqa: E402
+from service.results.aggregate import cell_means, spread  # noqa: E402
 from service.results.cache import MetricCache  # noqa: E402
-from service.results.jobs import column_rows, episode_matrix, read_columns  # noqa: E402
+from service.results.jobs import column_rows, read_columns  # noqa: E402
 from service.results.significance import paired  # noqa: E402
 from service.results.summary import seed_stats  # noqa: E402
 from service.results.summary_table import cell  # noqa: E402
 from service.results.experiment_refs import open_or_exit  # noqa: E402
-
-ADAPT_KEYS = [("adapt", "normalized_return"), ("adapt", "mse_safe"), ("adapt", "prior_mse_safe")]
-
+from service.results.windows import adapt_windows, windows_or_exit  # noqa: E402
 
 STATS = ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate")
 
@@ -131,45 +129,6 @@ def pooled(a: Study, b: Study, ref_a: str, ref_b: str, methods: list[str]) -> St
                  configs, source)
 
 
-def windows_of(specs: list[str]) -> list[tuple[int, int]]:
-    """``["1-20", "21-40"]`` -> ``[(0, 20), (20, 40)]``: 1-based inclusive -> 0-based half-open."""
-    out = []
-    for w in specs:
-        a, _, b = w.partition("-")
-        lo, hi = int(a), int(b or a)
-        if not 1 <= lo <= hi:
-            raise SystemExit(f"window {w!r}: want FIRST-LAST with 1 <= FIRST <= LAST")
-        out.append((lo - 1, hi))
-    return out
-
-
-def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows: list[tuple[int, int]]) -> dict[str, Any]:
-    """Per method and window, each finished seed's normalized adaptive return and g's gain."""
-    with db.read() as s:
-        jobs, snap = read_columns(s, MetricCache(), experiment_id, ADAPT_KEYS)
-    out: dict[str, Any] = {}
-    for method in methods:
-        used = [j for j in jobs if j.method == method and j.status == "finished"]
-        if not used:
-            continue
-
-        width = max(hi for _, hi in windows)
-        norm, learned, prior = (episode_matrix(snap.columns[k], snap, used, width) for k in ADAPT_KEYS)
-        width = max(m.shape[1] for m in (norm, learned, prior))
-        norm, learned, prior = (np.pad(m, ((0, 0), (0, width - m.shape[1])), constant_values=np.nan)
-                                for m in (norm, learned, prior))
-        gain = prior - learned
-        per = {}
-        for lo, hi in windows:
-            name = f"{lo + 1}-{hi}"
-            per[name] = {
-                "normalized_return": clean(dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist()))),
-                "g_gain_safe": clean(dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist()))),
-            }
-        out[method] = per
-    return out
-
-
 def eval_cells(db: Database, experiment_id: str, methods: list[str]) -> dict[str, dict[str, float]]:
     """Per method, each evaluation cell's mean normalized return over the finished seeds where it is feasible."""
     with db.read() as s:
@@ -214,13 +173,13 @@ def main() -> None:
         raise SystemExit("--cells reads one study: a cell's mean over seeds is not pooled across exports")
     methods = [args.method, args.base_method]
     with tempfile.TemporaryDirectory() as scratch:
-        study = read_study(args.study, args.database_url, Path(scratch) / "0", methods, windows_of(args.windows), args.cells)
+        study = read_study(args.study, args.database_url, Path(scratch) / "0", methods, windows_or_exit(args.windows), args.cells)
         for i, ref in enumerate(args.pool, 1):
             other, _, named = ref.partition(":")
             taken = [m for m in methods if m in named.split(",")] if named else methods
             if named and not taken:
                 raise SystemExit(f"--pool {ref}: none of {named} is a method this table reads ({', '.join(methods)})")
-            extra = read_study(other, None, Path(scratch) / str(i), methods, windows_of(args.windows), False)
+            extra = read_study(other, None, Path(scratch) / str(i), methods, windows_or_exit(args.windows), False)
             study = pooled(study, extra.only(taken) if named else extra, args.study, other, taken)
     exp, by, windows, cells = study.experiment, study.stats, study.windows, study.cells
     missing = [m for m in methods if m not in by]

@@ -7,6 +7,7 @@ experiment with its own oracle jobs, imported into a fresh SQLite store.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -119,3 +120,45 @@ def test_the_decision_names_each_condition_and_a_study_rule_can_ask_for_more(sto
     # batch 3's H1 arm had unsafe adaptive steps, so a zero bound fails on them, and only there
     assert strict["decision"]["variant_adapt_violation_rate"] > 0
     assert checks["mean adaptive violation rate <= 0.0"] is False
+
+
+def _adaptive_by_hand(arm: str, episodes: range) -> dict[int, float]:
+    """Per seed: mean of return / oracle return over the window's adaptive episodes where the oracle reached 100."""
+    folder = PROBES / arm
+    finished = {j["id"] for j in json.loads((folder / "jobs.json").read_text()) if j["status"] == "finished"}
+    ret: dict[tuple[str, int, int], float] = {}
+    with (folder / "metrics.csv").open() as f:
+        for r in csv.DictReader(f):
+            if r["name"] == "return" and r["phase"] == "adapt" and r["job_id"] in finished:
+                ret[(r["method"], int(r["seed"]), int(r["episode"]))] = float(r["value"])
+    ratios: dict[int, list[float]] = {}
+    for (m, seed, ep), v in ret.items():
+        oracle = ret.get(("oracle", seed, ep))
+        if m == "casrl" and ep in episodes and oracle is not None and oracle >= 100.0:
+            ratios.setdefault(seed, []).append(v / oracle)
+    return {s: sum(x) / len(x) for s, x in ratios.items()}
+
+
+def test_windows_are_the_adaptive_episodes_read_by_hand_and_outside_the_decision(
+        store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc, plain = compare(url, ids["b3-default"], ids["b3-replay-pretrain"])
+    rcw, out = compare(url, ids["b3-default"], ids["b3-replay-pretrain"], "--windows", "1-3", "4-6")
+    assert rc == rcw == 0, (plain, out)
+    assert out["decision"] == plain["decision"] and "windows" not in plain
+    for name, episodes in (("1-3", range(0, 3)), ("4-6", range(3, 6))):
+        w = out["windows"][name]
+        for side, arm in (("variant_by_seed", "b3-replay-pretrain"), ("base_by_seed", "b3-default")):
+            got = {int(k): v for k, v in w[side].items() if v is not None}
+            hand = _adaptive_by_hand(arm, episodes)
+            assert hand and got.keys() == hand.keys(), (name, side, got, hand)
+            assert all(abs(got[s] - hand[s]) < 1e-9 for s in hand), (name, side, got, hand)
+        pairs = [w["variant_by_seed"][k] - w["base_by_seed"][k] for k in w["variant_by_seed"]
+                 if w["variant_by_seed"][k] is not None and w["base_by_seed"].get(k) is not None]
+        assert w["n"] == len(pairs) and abs(w["difference"] - sum(pairs) / len(pairs)) < 1e-12
+
+
+def test_a_bad_window_is_named(store: tuple[str, dict[str, str]]) -> None:
+    url, ids = store
+    rc, out = compare(url, ids["b3-default"], ids["b3-replay-pretrain"], "--windows", "7-3")
+    assert rc != 0 and "window '7-3'" in out["error"], out
