@@ -27,17 +27,6 @@ from casrl.registry import make_env
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("audit") / "run"
-    args = [sys.executable, "-m", "casrl.cli", "train", "--env", "cartpole", "--method", "casrl", "--seed", "3",
-            "--episodes", "2", "--out", str(out), "--preset", "smoke",
-            "--set", "env.episode_steps=40", "--set", "eval.grid_size=1", "--set", "pretrain.mpc_episodes=0"]
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    return out
-
-
 def audit(run_dir: Path, *extra: str) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([sys.executable, str(ROOT / "bench" / "constraint_audit.py"), str(run_dir), "--drive", "oracle",
