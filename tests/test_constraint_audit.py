@@ -12,28 +12,21 @@ is known by hand and against the environment's own stepping.
 from __future__ import annotations
 
 import importlib.util
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 import pytest
 
+from bench_helpers import bench_json
 from casrl.registry import make_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def audit(run_dir: Path, *extra: str) -> dict:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "constraint_audit.py"), str(run_dir), "--drive", "oracle",
-                           "--every", "3", "--candidates", "60", "--seed", "5", "--params", "l=0.6,p_m=0.2,c_m=0.6", *extra],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return bench_json("constraint_audit.py", str(run_dir), "--drive", "oracle", "--every", "3", "--candidates", "60",
+                      "--seed", "5", "--params", "l=0.6,p_m=0.2,c_m=0.6", *extra)
 
 
 def test_flags_fall_as_delta_rises_over_the_same_candidates(run_dir: Path) -> None:

@@ -7,22 +7,14 @@ error does move, and the same command gives the same numbers.
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench_helpers import bench_json, run_bench
 
 
 def further(run_dir: Path, *extra: str) -> dict:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "g_training.py"), str(run_dir),
-                           "--cells", "l=0.6,p_m=0.2,c_m=0.6", "--extra", "0", "30", "60", "--seed", "5", *extra],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return bench_json("g_training.py", str(run_dir), "--cells", "l=0.6,p_m=0.2,c_m=0.6", "--extra", "0", "30", "60",
+                      "--seed", "5", *extra)
 
 
 def test_only_g_moves_and_the_same_command_gives_the_same_numbers(run_dir: Path) -> None:
@@ -36,7 +28,5 @@ def test_only_g_moves_and_the_same_command_gives_the_same_numbers(run_dir: Path)
 
 
 def test_the_extra_counts_must_increase(run_dir: Path) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "g_training.py"), str(run_dir), "--extra", "50", "10"],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    proc = run_bench("g_training.py", str(run_dir), "--extra", "50", "10")
     assert proc.returncode != 0 and "increasing" in proc.stderr
