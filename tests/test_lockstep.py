@@ -87,6 +87,44 @@ def test_cells_at_different_steps_of_their_episodes_are_refused(adapted):
         method.act_many(cells, np.stack([next_obs, obs[1]]), "eval")
 
 
+def _score_both_ways(method, episode, k: int, with_prior: bool, seed: int = 7):
+    """One cell's candidates scored as the sequential planner scores them (``Method.act``'s step, one start
+    state) and as lockstep does (``lockstep_step`` of that cell alone, the start state per candidate), after
+    the same ``k`` transitions of context and with the same latent draws."""
+    method.reset_context()
+    (cell,) = method.lockstep_cells([seed])
+    for t in range(k):
+        args = (episode.obs[t].numpy(), episode.act[t].numpy(), episode.next_obs[t].numpy(), bool(episode.unsafe[t]))
+        method.observe(*args)
+        method.observe_cell(cell, *args)
+    obs = episode.obs[k]
+    planner = method.planner
+    gen = torch.Generator().manual_seed(0)
+    pop = max(method.cfg.cem.populations())
+    seqs = torch.rand(pop, method.cfg.planner.horizon, method.task.act_dim, generator=gen) * 2 - 1
+    with torch.no_grad():
+        method.dev_gen.manual_seed(seed)
+        sequential = planner.score(obs, method.learned_step(method.context()) if hasattr(method, "learned_step")
+                                   else method.h_step(), seqs, with_prior)
+        cell.generator.manual_seed(seed)
+        lockstep = planner.score(obs[None].repeat_interleave(pop, 0), method.lockstep_step([cell]), seqs, with_prior)
+    method.reset_context()
+    return sequential, lockstep
+
+
+@pytest.mark.parametrize("with_prior", [True, False], ids=["prior rows", "learned rows only"])
+def test_lockstep_scores_a_cell_as_the_sequential_planner_does(adapted, with_prior):
+    # the lockstep path's own rollout (per-cell context and latents, batched attention, start rows per
+    # candidate) against the sequential one on the same candidates: with and without the prior block,
+    # the two layouts a run with planner.prior_constraint_until plans with before and after its switch
+    method, _, _ = adapted
+    episode = method.pretrain_data.episodes[-1]  # every model-based method keeps T_pre
+    for k in (1, len(episode) - 1):
+        sequential, lockstep = _score_both_ways(method, episode, k, with_prior)
+        torch.testing.assert_close(lockstep, sequential, rtol=1e-4, atol=1e-3)
+        assert sequential.std() > 0  # the candidates are told apart
+
+
 @pytest.fixture(scope="module")
 def lockstep_run():
     sink, store = ListSink(), MemoryCheckpointStore()
