@@ -35,7 +35,7 @@ from service.results.cache import MetricCache
 from service.results.experiment_refs import open_or_exit
 from service.results.significance import paired
 from service.results.summary import seed_stats
-from service.results.windows import adapt_windows, windows_or_exit
+from service.results.windows import adapt_windows, window_name, windows_or_exit
 
 STATS = ("normalized_return", "normalized_final_return", "eval_return", "final_return", "eval_violation_rate",
          "violation_rate")
@@ -123,12 +123,10 @@ def main() -> None:
         print(f"{name:24s} n={test['n']} variant-base={test['difference']} [{test['ci_low']}, {test['ci_high']}] p={test['p']}")
     if windows:
         out["windows"] = {}
-        for name in wa.keys() | wb.keys():
+        for name in map(window_name, windows):  # in the order given
             test = paired(wa.get(name, {}), wb.get(name, {})).as_dict()
             out["windows"][name] = {"variant_by_seed": wa.get(name, {}), "base_by_seed": wb.get(name, {}), **test}
-        for name in sorted(out["windows"], key=lambda w: int(w.split("-")[0])):
-            t = out["windows"][name]
-            print(f"adaptive {name:15s} n={t['n']} variant-base={t['difference']} [{t['ci_low']}, {t['ci_high']}] p={t['p']}")
+            print(f"adaptive {name:15s} n={test['n']} variant-base={test['difference']} [{test['ci_low']}, {test['ci_high']}] p={test['p']}")
     out["decision"] = decide(out, a, args.alpha, args.min_seeds, args.max_violation, args.max_adapt_violation)
     print(json.dumps(out, default=str))
 

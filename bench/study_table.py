@@ -51,7 +51,7 @@ from service.results.significance import paired  # noqa: E402
 from service.results.summary import seed_stats  # noqa: E402
 from service.results.summary_table import cell  # noqa: E402
 from service.results.experiment_refs import open_or_exit  # noqa: E402
-from service.results.windows import adapt_windows, windows_or_exit  # noqa: E402
+from service.results.windows import adapt_windows, finite_values, windows_or_exit  # noqa: E402
 
 STATS = ("normalized_return", "eval_return", "eval_violation_rate", "violation_rate")
 
@@ -97,7 +97,7 @@ def read_study(ref: str, database_url: str | None, scratch: Path, methods: list[
     db, (exp,) = open_or_exit([ref], database_url, scratch)
     with db.read() as s:
         stats, _, _ = seed_stats(s, MetricCache(), exp, include="finished")
-    by = {st.group.method: {name: clean(st.by_seed(name)) for name in STATS} for st in stats}
+    by = {st.group.method: {name: finite_values(st.by_seed(name)) for name in STATS} for st in stats}
     seeds = {st.group.method: sorted(st.seeds) for st in stats}
     win = adapt_windows(db, exp, methods, windows)
     cells = eval_cells(db, exp, methods) if with_cells and all(m in by for m in methods) else None
@@ -148,10 +148,6 @@ def eval_cells(db: Database, experiment_id: str, methods: list[str]) -> dict[str
 def fmt(values: dict[int, float | None], percent: bool = False) -> str:
     """The summary's own cell (``summary_table.cell``): mean [95 % interval] (n seeds)."""
     return cell(spread(values.values()).as_dict(), percent)
-
-
-def clean(d: dict[int, float | None]) -> dict[int, float | None]:
-    return {k: (None if v is None or not np.isfinite(v) else float(v)) for k, v in d.items()}
 
 
 def main() -> None:
@@ -221,8 +217,8 @@ def main() -> None:
     print("|---|---|---|---|")
     for method, per in windows.items():
         for name, w in per.items():
-            gain = clean(w["g_gain_safe"])
-            print(f"| {name} | {method} | {fmt(clean(w['normalized_return']))} | "
+            gain = finite_values(w["g_gain_safe"])
+            print(f"| {name} | {method} | {fmt(finite_values(w['normalized_return']))} | "
                   f"{fmt(gain)} |")
     if cells is not None:
         print(f"\n| cell (l-p_m-c_m index) | {args.method} | {args.base_method} |\n|---|---|---|")

@@ -59,8 +59,8 @@ class CASRL(ModelBasedMethod):
         self.replay = EpisodicReplay(ac.replay_episodes)
         self.g_ready = False
         self._r_pre: torch.Tensor | None = None  # anp.evidence_gate's reference, derived from h and T_pre on demand
-        # the last episode scored and its (x, y, n, causal means): see episode_causal_means
-        self._episode_means_memo: tuple[Episode, tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]] | None = None
+        # the last episode scored (its obs, act, next_obs) and its (x, y, n, causal means): see episode_causal_means
+        self._episode_means_memo: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, torch.Tensor, int, torch.Tensor]] | None = None
 
     # ---- g's data -----------------------------------------------------------------
     @torch.no_grad()
@@ -500,13 +500,14 @@ class CASRL(ModelBasedMethod):
         """g's inputs, targets, context length and :meth:`causal_means` for a whole episode, kept for the episode
         last asked about until g next trains: the run scores an episode (``prediction_errors``) and then reads
         the gate's weight on it (``component_errors``) with the same g, and the T x T encoding is the costly part."""
-        memo = self._episode_means_memo
-        if memo is not None and memo[0] is episode:
+        key = (episode.obs, episode.act, episode.next_obs)  # what they depend on: not the unsafe flags, so
+        memo = self._episode_means_memo                      # an episode's masked views share one encoding
+        if memo is not None and all(a is b for a, b in zip(memo[0], key)):
             return memo[1]
-        x, y = self.g_xy(episode.obs, episode.act, episode.next_obs)
+        x, y = self.g_xy(*key)
         n = max(1, self.cfg.planner.context_size)
         out = (x, y, n, self.causal_means(x, y, n))
-        self._episode_means_memo = (episode, out)
+        self._episode_means_memo = (key, out)
         return out
 
     @torch.no_grad()

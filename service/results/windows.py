@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from service.core.db import Database
+from service.core.types import finite_or_none
 from service.results.aggregate import row_means
 from service.results.cache import MetricCache
 from service.results.jobs import episode_matrix, read_columns
@@ -25,12 +26,13 @@ def parse_windows(specs: list[str]) -> list[tuple[int, int]]:
     out = []
     for w in specs:
         a, _, b = w.partition("-")
+        bad = ValueError(f"window {w!r}: want FIRST-LAST with 1 <= FIRST <= LAST")
         try:
             lo, hi = int(a), int(b or a)
         except ValueError:
-            lo = hi = 0
+            raise bad from None
         if not 1 <= lo <= hi:
-            raise ValueError(f"window {w!r}: want FIRST-LAST with 1 <= FIRST <= LAST")
+            raise bad
         out.append((lo - 1, hi))
     return out
 
@@ -48,8 +50,9 @@ def window_name(window: tuple[int, int]) -> str:
     return f"{lo + 1}-{hi}"
 
 
-def _finite(d: dict[int, float]) -> dict[int, float | None]:
-    return {k: (float(v) if np.isfinite(v) else None) for k, v in d.items()}
+def finite_values(d: dict[int, Any]) -> dict[int, float | None]:
+    """Each value as a float, None where it is missing or not finite (JSON has no NaN)."""
+    return {k: finite_or_none(v) for k, v in d.items()}
 
 
 def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows: list[tuple[int, int]]) -> dict[str, Any]:
@@ -71,8 +74,8 @@ def adapt_windows(db: Database, experiment_id: str, methods: list[str], windows:
         per = {}
         for lo, hi in windows:
             per[window_name((lo, hi))] = {
-                "normalized_return": _finite(dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist()))),
-                "g_gain_safe": _finite(dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist()))),
+                "normalized_return": finite_values(dict(zip((j.seed for j in used), row_means(norm, lo, hi).tolist()))),
+                "g_gain_safe": finite_values(dict(zip((j.seed for j in used), row_means(gain, lo, hi).tolist()))),
             }
         out[method] = per
     return out
