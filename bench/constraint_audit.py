@@ -38,9 +38,11 @@ import argparse
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
 from casrl import RunSpec
 from casrl.buffer import Episode
@@ -55,9 +57,29 @@ from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config
 
 
-def load(run_dir: Path) -> tuple[RunSpec, Config, TaskSpec, CASRL, int]:
+def parse_sets(pairs: list[str]) -> dict[str, Any]:
+    """``--set anp.residual_targets=true ...`` as config overrides, each value read as YAML (true, 0.2, [1, 2])."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {pair!r}: want dotted.key=value")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def load(run_dir: Path, sets: dict[str, Any] | None = None) -> tuple[RunSpec, Config, TaskSpec, CASRL, int]:
+    """The run's spec, config, task and method at its latest checkpoint.
+
+    ``sets`` are config overrides laid over the run's own before the method is built: a
+    counterfactual on the same trained state (a setting the run did not have, such as a
+    gate or a training option), which the output then names.  A setting that changes the
+    models' shapes fails to load, as it should.
+    """
     meta = json.loads((run_dir / "config.json").read_text())
     spec = RunSpec.model_validate(meta["spec"])
+    if sets:
+        spec = spec.model_copy(update={"overrides": {**spec.overrides, **sets}})
     cfg = resolve_config(spec)
     task = make_task(spec.env, cfg.env.episode_steps)
     method = method_class(spec.method)(cfg, task, torch.device("cpu"), spec.seed)
@@ -109,11 +131,13 @@ def main() -> None:
                     help="risk levels to count flags at as well as the run's own planner.delta")
     ap.add_argument("--drive", choices=("self", "oracle"), default="self",
                     help="whose actions step the episode and centre the candidates: the run's planner or the oracle's")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="config overrides laid over the run's (a counterfactual on the same checkpoint)")
     args = ap.parse_args()
     if bad := [d for d in args.delta if not 0.0 <= d < 1.0]:
         ap.error(f"--delta {bad}: a risk level is a share of particles in [0, 1)")
     torch.set_num_threads(1)
-    spec, cfg, task, m, done = load(args.run_dir)
+    spec, cfg, task, m, done = load(args.run_dir, parse_sets(args.set))
     if spec.env != "cartpole" or not hasattr(m, "learned_step"):
         raise SystemExit("the audit needs a CASRL-family run on the cart-pole (true dynamics are known there)")
     params = {k: float(v) for k, v in (kv.split("=") for kv in args.params.split(","))}
@@ -187,6 +211,7 @@ def main() -> None:
     for region, e in errors.items():
         print(f"  one-step MSE {region:9s} (n={e['n']:3d}): h {e['h']:.5f}  h+g {e['h+g']:.5f}")
     print(json.dumps({"benchmark": "constraint_audit", "drive": args.drive, "params": params, "seed": args.seed,
+                      "sets": parse_sets(args.set),
                       "return": sum(rewards), "audit": audit, "model_error": errors,
                       "margin_median_deg": margin_medians,
                       "audit_at_delta": {str(d): {k: dict(v) for k, v in t.items()} for d, t in by_delta.items()}}))

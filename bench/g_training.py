@@ -1,7 +1,7 @@
 """Is g trained to the end of what its data hold? g trained further from a job's checkpoint, scored on fresh episodes.
 
     python bench/g_training.py RUN_DIR [--cells "l=1.0,p_m=0.2,c_m=1.0" ...] [--extra 0 2500 5000 10000]
-                               [--seed 100] [--episodes-per-cell 1]
+                               [--seed 100] [--episodes-per-cell 1] [--set anp.residual_targets=true]
 
 ``RUN_DIR`` is laid out as for ``bench/constraint_audit.py`` (``config.json`` with the job's run spec,
 and ``checkpoints/``); the latest checkpoint is read, normally the one taken when adaptation ended.
@@ -11,6 +11,10 @@ takes its ordinary updates (``CASRL.train_g``: the run's batch draws, optimiser 
 checkpoint left them) up to each ``--extra`` count in turn, and after each the one-step error
 of h alone and of h + g (g with the causal context, as the run's metric scores it) is measured
 on those episodes, overall on the safe transitions and per region of the pole.
+
+``--set KEY=VALUE`` lays config overrides over the run's before g trains further: the same
+checkpoint trained on under another training option (``anp.residual_targets``), against the
+same command without it.
 
 What it can show: if h + g's error keeps falling as g trains on the data it already has, g was
 stopped short (its update budget binds); if it is flat, more updates alone will not help and
@@ -37,7 +41,7 @@ from casrl.methods.casrl import CASRL  # noqa: E402
 from casrl.methods.oracle import Oracle  # noqa: E402
 from casrl.registry import make_env  # noqa: E402
 
-from constraint_audit import load  # noqa: E402
+from constraint_audit import load, parse_sets  # noqa: E402
 
 
 def parse_cell(text: str) -> dict[str, float]:
@@ -96,17 +100,21 @@ def main() -> None:
                     help="g's further updates at which to score, increasing")
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--episodes-per-cell", type=int, default=1)
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="config overrides laid over the run's before g trains further (e.g. anp.residual_targets=true)")
     args = ap.parse_args()
     if args.extra != sorted(set(args.extra)) or args.extra[0] < 0:
         ap.error("--extra: increasing counts from 0 or more")
     torch.set_num_threads(1)
-    spec, cfg, task, m, done = load(args.run_dir)
+    sets = parse_sets(args.set)
+    spec, cfg, task, m, done = load(args.run_dir, sets)
     if not isinstance(m, CASRL) or not m.g_ready:
         raise SystemExit("the check needs a CASRL-family checkpoint with a trained g")
     cells = [parse_cell(c) for c in args.cells]
     print(f"# host: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
     print(f"# run {args.run_dir}: {spec.method} seed {spec.seed}, episodes done {done}, "
-          f"g's updates per episode {cfg.anp.updates_per_episode}, replay {len(m.replay)} episodes")
+          f"g's updates per episode {cfg.anp.updates_per_episode}, replay {len(m.replay)} episodes"
+          + (f", with {sets}" if sets else ""))
     fresh: dict[str, list[Episode]] = {}
     for params in cells:
         name = ",".join(f"{k}={v:g}" for k, v in params.items())
@@ -125,7 +133,7 @@ def main() -> None:
             row = "  ".join(f"{r} h {v['h']:.5f} h+g {v['h+g']:.5f} (n={v['n']})" for r, v in per.items())
             print(f"+{extra:6d} updates  {name}: {row}")
     print(json.dumps({"benchmark": "g_training", "run": str(args.run_dir), "method": spec.method, "seed": spec.seed,
-                      "episodes_done": done, "cells": list(fresh), "extra_updates": args.extra,
+                      "episodes_done": done, "sets": sets, "cells": list(fresh), "extra_updates": args.extra,
                       "update_cpu_s": seconds, "mse": {str(k): v for k, v in table.items()}}))
 
 

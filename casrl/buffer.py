@@ -85,6 +85,7 @@ def split_context_target(
     max_context: int = 100,
     extra_targets: int = 50,
     prioritized: bool = True,
+    extra_weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of a context set C and a target set T (a superset of C) for one episode.
 
@@ -92,6 +93,13 @@ def split_context_target(
     points.  With ``prioritized``, every unsafe transition goes into T first and C is
     drawn from the safe ones (the paper: unsafe data first into T, then safe data
     uniformly into C and T); without it C and T are uniform over all transitions.
+
+    ``extra_weights`` (one per transition, >= 0; ``anp.residual_targets``) draws the extra
+    targets from what C left, without replacement, with probability proportional to the
+    weight instead of uniformly.  C stays uniform either way: the planner's context is
+    the episode's recent transitions, whatever they hold, so g must learn to read such a
+    context; only what g is asked to predict moves towards where the weights are.  Without
+    weights the draws are those of the paper's rule, call for call.
     """
     n = int(unsafe.shape[0])
     if n == 0:
@@ -106,14 +114,30 @@ def split_context_target(
         n_ctx = min(n_ctx, pool.numel())
         ctx = pool[:n_ctx]
         n_extra = min(extra_targets, pool.numel() - n_ctx)
-        target = torch.cat([unsafe_idx, ctx, pool[n_ctx : n_ctx + n_extra]])
+        target = torch.cat([unsafe_idx, ctx, _extras(pool, n_ctx, n_extra, extra_weights, generator)])
         if ctx.numel() == 0:  # an all-unsafe episode still gives the latent path a context
             ctx = unsafe_idx[:1]
         return ctx, target
     pool = torch.randperm(n, generator=generator)
     n_ctx = min(n_ctx, n)
     n_extra = min(extra_targets, n - n_ctx)
-    return pool[:n_ctx], pool[: n_ctx + n_extra]
+    return pool[:n_ctx], torch.cat([pool[:n_ctx], _extras(pool, n_ctx, n_extra, extra_weights, generator)])
+
+
+def _extras(pool: torch.Tensor, n_ctx: int, n_extra: int, weights: torch.Tensor | None,
+            generator: torch.Generator) -> torch.Tensor:
+    """The ``n_extra`` extra targets from ``pool[n_ctx:]``: its head (uniform, as ``pool`` is a random
+    permutation) or, with ``weights``, a draw without replacement proportional to them.
+
+    Every candidate keeps a floor of 1e-6 of the mean weight, so a draw of more extras than there
+    are transitions with weight above zero is still defined (the zero-weight ones come last).
+    """
+    rest = pool[n_ctx:]
+    if weights is None or n_extra <= 0:
+        return rest[:n_extra]
+    w = weights[rest].double().clamp_min(0.0)
+    w = w + 1e-6 * w.mean().clamp_min(torch.finfo(torch.float64).tiny)
+    return rest[torch.multinomial(w, n_extra, replacement=False, generator=generator)]
 
 
 def pad_sets(

@@ -71,7 +71,7 @@ class EnsembleConfig(Section):
 
 
 class ANPConfig(Section):
-    added_later = frozenset({"input_clip", "evidence_gate", "replay_pretrain_pinned", "validation_gate"})
+    added_later = frozenset({"input_clip", "evidence_gate", "replay_pretrain_pinned", "validation_gate", "residual_targets"})
 
     @model_validator(mode="after")
     def _heads_divide(self) -> ANPConfig:
@@ -114,6 +114,11 @@ class ANPConfig(Section):
         False, description="with replay_pretrain: the T_pre episodes stay in g's replay for the whole run, outside its cap "
         "(replay_episodes); without it, from adaptive episode replay_episodes - |T_pre| + 1 on, each new episode evicts one "
         "of them, and none is left after replay_episodes adaptive episodes"
+    )
+    residual_targets: bool = Field(
+        False, description="draw g's extra targets in each episode with probability proportional to h's squared "
+        "residual there, not uniformly (the context stays uniform): g's likelihood leans on the transitions where h is "
+        "wrong, such as the few near upright at the long pole (a deviation; docs/probes.md, H11)"
     )
     sample_noise: bool = Field(True, description="sample g's aleatoric noise in rollouts (else use its mean)")
     input_clip: float | None = Field(

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from casrl.buffer import Episode, EpisodicReplay, pad_sets, split_context_target
@@ -52,3 +53,43 @@ def test_replay_keeps_the_last_episodes_and_round_trips():
 def test_pad_sets_masks_padding():
     X, Y, M = pad_sets([torch.ones(2, 3), torch.ones(4, 3)], [torch.ones(2, 1), torch.ones(4, 1)])
     assert X.shape == (2, 4, 3) and M.sum().item() == 6 and not M[0, 2:].any()
+
+
+def _draws(unsafe, weights, prioritized, n=300, seed=2):
+    g = torch.Generator().manual_seed(seed)
+    return [split_context_target(unsafe, g, max_context=100, extra_targets=20, prioritized=prioritized,
+                                 extra_weights=weights) for _ in range(n)]
+
+
+@pytest.mark.parametrize("prioritized", [True, False])
+def test_residual_weights_draw_the_extra_targets_where_h_is_wrong_and_leave_the_context_uniform(prioritized):
+    """anp.residual_targets: ten transitions carry 1000 times the others' weight (h's squared residual)."""
+    unsafe = _unsafe_mask(200, [3, 77, 150])
+    hot = list(range(100, 110))
+    weights = torch.full((200,), 0.001)
+    weights[hot] = 1.0
+    hot_set = set(hot)
+    for label, w in (("weighted", weights), ("uniform", None)):
+        covered, ctx_hot, ctx_cold = 0, 0, 0
+        for ctx, tgt in _draws(unsafe, w, prioritized):
+            c, t = set(ctx.tolist()), set(tgt.tolist())
+            assert c <= t and len(t) == len(tgt)
+            if prioritized:
+                assert set(torch.nonzero(unsafe).flatten().tolist()) <= t
+            covered += hot_set <= t
+            ctx_hot += len(c & hot_set)
+            ctx_cold += len(c - hot_set)
+        share = ctx_hot / (ctx_hot + ctx_cold)
+        assert abs(share - len(hot) / (200 - (3 if prioritized else 0))) < 0.01, label  # C: uniform either way
+        if label == "weighted":
+            assert covered >= 0.95 * 300
+        else:
+            assert covered <= 0.05 * 300  # a uniform draw rarely holds all ten
+
+
+def test_residual_weights_still_fill_the_extras_when_few_weights_are_above_zero():
+    unsafe = torch.zeros(60, dtype=torch.bool)
+    weights = torch.zeros(60)
+    weights[[5, 6]] = 2.0
+    for ctx, tgt in _draws(unsafe, weights, True, n=50):
+        assert len(set(tgt.tolist())) == len(tgt) == min(60, ctx.numel() + 20)

@@ -30,3 +30,19 @@ def test_only_g_moves_and_the_same_command_gives_the_same_numbers(run_dir: Path)
 def test_the_extra_counts_must_increase(run_dir: Path) -> None:
     proc = run_bench("g_training.py", str(run_dir), "--extra", "50", "10")
     assert proc.returncode != 0 and "increasing" in proc.stderr
+
+
+def test_a_set_option_trains_the_same_checkpoint_another_way(run_dir: Path) -> None:
+    """--set lays an override over the run's: the same state before g trains, other numbers after."""
+    plain = further(run_dir)
+    other = further(run_dir, "--set", "anp.residual_targets=true")
+    (cell,) = plain["cells"]
+    assert other["sets"] == {"anp.residual_targets": True} and plain["sets"] == {}
+    assert other["mse"]["0"] == plain["mse"]["0"]  # one checkpoint, untouched until g trains
+    assert other["mse"]["60"][cell]["all"]["h"] == plain["mse"]["60"][cell]["all"]["h"]
+    assert other["mse"]["60"][cell]["all"]["h+g"] != plain["mse"]["60"][cell]["all"]["h+g"]
+
+
+def test_a_set_key_that_does_not_exist_is_named(run_dir: Path) -> None:
+    proc = run_bench("g_training.py", str(run_dir), "--extra", "0", "--set", "anp.no_such_option=1")
+    assert proc.returncode != 0 and "no_such_option" in proc.stderr

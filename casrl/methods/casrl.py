@@ -102,7 +102,9 @@ class CASRL(ModelBasedMethod):
         targets, context_rows = [], []
         for i in picks.tolist():
             ep = episodes[i]
-            ci, ti = split_context_target(ep.unsafe, self.generator, ac.max_context, ac.extra_targets, ac.prioritized)
+            weights = ep.extras["y"].pow(2).sum(-1) if ac.residual_targets else None
+            ci, ti = split_context_target(ep.unsafe, self.generator, ac.max_context, ac.extra_targets, ac.prioritized,
+                                          weights)
             where = torch.full((len(ep),), -1, dtype=torch.long)
             where[ti] = torch.arange(ti.numel())  # the targets are distinct transitions holding every context one
             rows = where[ci]
