@@ -122,11 +122,19 @@ class CasrlWorker(Worker):
 
 
 def preload_library() -> None:
-    """Imports torch and the library once in the parent (CPU only; CUDA stays untouched)."""
+    """Imports torch and every module of the library once in the parent (CPU only; CUDA stays untouched).
+
+    Every module, not only the run loop: one that a horse imported for itself would be read from
+    disk when its job reached it, so an edit to the source tree during a study would hand the job
+    half old, half new code.  Loaded here, each horse runs what its parent loaded, and
+    ``CASRL_LIBRARY_SOURCE`` (the fingerprint of that source) goes into every job's summary.
+    """
     try:
-        import casrl.run  # noqa: F401
+        from casrl.source import load_pinned
     except ImportError:
-        log.warning("casrl.run is not importable yet; horses will import on demand")
+        log.warning("the library is not importable yet; horses will import it on demand")
+    else:
+        load_pinned()
     import workers.job  # noqa: F401
 
 

@@ -7,7 +7,9 @@ checkpoint (every metric row exactly once), SIGTERM preemption, cancel, and fail
 from __future__ import annotations
 
 import os
+import shutil
 import signal
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -23,7 +25,9 @@ from service.core import queries
 from service.core.db import Database
 from service.core.events import events_after
 from service.core.models import Episode, Job, Metric
-from svc_helpers import TINY, make_settings, start_worker, stop_process, wait_until
+from casrl.source import source_fingerprint
+from svc_helpers import (ROOT, TINY, make_settings, read_log, settings_env, spawn_logged, start_worker, stop_process,
+                         wait_until)
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -91,6 +95,31 @@ def test_burst_worker_runs_real_jobs(wsettings: Settings) -> None:
         exp_id = job(wsettings, job_ids[0]).experiment_id
         kinds = Counter(e.kind for e in events_after(s, exp_id, limit=1000))
     assert kinds["metrics"] == 2 * n and kinds["job.status"] == 4  # running + finished per job
+
+
+def test_an_edit_to_the_library_after_the_worker_started_does_not_reach_its_jobs(wsettings: Settings, tmp_path: Path) -> None:
+    """A study's workers run the code they started with: an edit to the source tree mid-study (here, a
+    method module that now fails on import, which a horse used to import for itself when its job reached
+    it) changes nothing a job runs, and the job's summary names the source it ran."""
+    src = tmp_path / "src"  # a source tree of its own, run from its root as a study's checkout would be
+    for package in ("casrl", "service", "workers"):
+        shutil.copytree(ROOT / package, src / package, ignore=shutil.ignore_patterns("__pycache__"))
+    started_with = source_fingerprint(src / "casrl")
+    env = settings_env(wsettings, PYTHONPATH=os.pathsep.join([str(src), str(Path(__file__).resolve().parent)]))
+    worker = spawn_logged([sys.executable, "-m", "service.cli", "worker"], env, cwd=src, start_new_session=True)
+    try:
+        wait_until(lambda: "casrl worker" in read_log(worker) or worker.poll() is not None, timeout=90, what="worker start")
+        assert worker.poll() is None, read_log(worker)
+        with open(src / "casrl" / "methods" / "casrl.py", "a") as f:
+            f.write("\nraise RuntimeError('edited after the worker started')\n")
+        assert source_fingerprint(src / "casrl") != started_with
+        (job_id,) = submit(wsettings)
+        wait_until(lambda: job(wsettings, job_id).status in ("finished", "failed"), timeout=150, what="the job")
+        j = job(wsettings, job_id)
+        assert j.status == "finished", (j.error, read_log(worker))
+        assert j.summary["library_source"] == started_with
+    finally:
+        stop_process(worker)
 
 
 @pytest.mark.slow
