@@ -28,19 +28,47 @@ def export_cmd(
     checkpoints: Annotated[bool, typer.Option("--checkpoints", help="also the newest checkpoint of every unfinished job")] = False,
     database_url: Annotated[str | None, typer.Option(help="this database instead of DATABASE_URL")] = None,
     artifact_url: Annotated[str | None, typer.Option(help="this artifact store instead of ARTIFACT_URL")] = None,
+    follow: Annotated[bool, typer.Option("--follow", help="keep the folder current: export again every --every seconds "
+                                         "until no job is queued or running")] = False,
+    every: Annotated[float, typer.Option(min=0.1, help="seconds between exports with --follow")] = 60.0,
+    exec_cmd: Annotated[str | None, typer.Option("--exec", help="with --follow, a shell command run after every export "
+                                                 "in which more jobs had finished (CASRL_EXPORT_FINISHED holds the count)")] = None,
 ) -> None:
-    """Write everything an experiment's figures and claims are computed from into a folder (reads the store)."""
+    """Write everything an experiment's figures and claims are computed from into a folder (reads the store).
+
+    With ``--follow`` the folder follows a running study, so a machine lost mid-study loses at most the
+    jobs that had not finished: ``--exec`` can commit the folder each time a job finishes.
+    """
+    import os
+    import subprocess
+    import time
+
+    from service.core.models import ACTIVE_STATUSES
     from service.results.transfer import export_experiment
 
+    if exec_cmd and not follow:
+        console.print("[red]--exec runs after each export of --follow: add --follow[/red]")
+        raise typer.Exit(2)
     db, artifacts = _store(database_url, artifact_url)
-    try:
-        manifest = export_experiment(db, experiment_id, out, artifacts, checkpoints=checkpoints)
-    except KeyError as exc:
-        console.print(f"[red]no experiment {experiment_id} in {db.engine.url.render_as_string(hide_password=True)}[/red]")
-        raise typer.Exit(1) from exc
-    c = manifest["counts"]
-    console.print(f"exported {experiment_id}: {c['jobs']} jobs {c['by_status']}, {c['metric_rows']} metric rows, "
-                  f"{c['episode_rows']} episodes, {c['checkpoints']} checkpoints")
+    finished_before = 0
+    while True:
+        try:
+            manifest = export_experiment(db, experiment_id, out, artifacts, checkpoints=checkpoints)
+        except KeyError as exc:
+            console.print(f"[red]no experiment {experiment_id} in {db.engine.url.render_as_string(hide_password=True)}[/red]")
+            raise typer.Exit(1) from exc
+        c = manifest["counts"]
+        console.print(f"exported {experiment_id}: {c['jobs']} jobs {c['by_status']}, {c['metric_rows']} metric rows, "
+                      f"{c['episode_rows']} episodes, {c['checkpoints']} checkpoints")
+        finished = c["by_status"].get("finished", 0)
+        if exec_cmd and finished > finished_before:
+            done = subprocess.run(exec_cmd, shell=True, env={**os.environ, "CASRL_EXPORT_FINISHED": str(finished)})
+            if done.returncode != 0:
+                console.print(f"[yellow]--exec exited {done.returncode}; following on[/yellow]")
+        finished_before = max(finished_before, finished)
+        if not follow or not any(c["by_status"].get(status, 0) for status in ACTIVE_STATUSES):
+            break
+        time.sleep(every)
     print(out)
 
 

@@ -6,9 +6,11 @@ checkpoint (every metric row exactly once), SIGTERM preemption, cancel, and fail
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
+import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
@@ -120,6 +122,39 @@ def test_an_edit_to_the_library_after_the_worker_started_does_not_reach_its_jobs
         assert j.summary["library_source"] == started_with
     finally:
         stop_process(worker)
+
+
+def test_export_follow_keeps_the_folder_current_until_the_study_ends(wsettings: Settings, tmp_path: Path) -> None:
+    """``casrl export --follow`` exports a running study again and again, runs ``--exec`` once for each rise in
+    the finished count (so each finished job can be committed the moment it lands), and stops by itself
+    when no job is queued or running: a machine lost mid-study then loses only unfinished jobs."""
+    job_ids = submit(wsettings, seeds=2)
+    exp_id = job(wsettings, job_ids[0]).experiment_id
+    out, log = tmp_path / "export", tmp_path / "finished.log"
+    follower = spawn_logged(
+        [sys.executable, "-m", "service.cli", "export", exp_id, "--out", str(out), "--follow", "--every", "0.3",
+         "--exec", f'echo "$CASRL_EXPORT_FINISHED" >> {log}'],
+        settings_env(wsettings), cwd=ROOT,
+    )
+    try:
+        wait_until(lambda: (out / "experiment.json").exists() or follower.poll() is not None, timeout=60, what="the first export")
+        assert follower.poll() is None, read_log(follower)  # both jobs are queued: it follows
+        assert not log.exists()  # nothing finished yet, so nothing was run
+        worker = start_worker(wsettings, "--burst")
+        assert worker.wait(timeout=150) == 0, stop_process(worker)
+        assert follower.wait(timeout=60) == 0, read_log(follower)  # the study ended: so does the follower
+    finally:
+        stop_process(follower)
+    manifest = json.loads((out / "experiment.json").read_text())
+    assert manifest["counts"]["by_status"] == {"finished": 2}
+    counts = [int(line) for line in log.read_text().split()]
+    assert counts == sorted(set(counts)) and counts[-1] == 2  # once per rise, the last one with both jobs in
+
+
+def test_export_exec_needs_follow(wsettings: Settings, tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "service.cli", "export", "exp_x", "--out", str(tmp_path / "e"),
+                           "--exec", "true"], env=settings_env(wsettings), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "--follow" in done.stdout + done.stderr
 
 
 @pytest.mark.slow
