@@ -1,0 +1,36 @@
+name: casrl-v5-h8
+env: cartpole
+methods:
+- name: casrl
+  overrides:
+    anp.replay_pretrain: true
+    planner.prior_constraint_until: 20
+    ensemble.holdout_split: fixed
+- name: oracle
+  overrides: {}
+seeds:
+- 45
+- 46
+- 47
+- 48
+- 49
+episodes: null
+preset: study
+overrides:
+  adapt_episodes: 100
+grid:
+  mode: grid
+  size:
+    l: 3
+    p_m: 3
+    c_m: 3
+  axes: null
+  episodes_per_cell: 1
+  sample_episodes: null
+  lockstep: true
+resources:
+  device: cpu
+  threads: 1
+  queue: null
+  timeout_s: null
+priority: normal
