@@ -28,6 +28,7 @@ from casrl.planning.mpc import stop_check, throttled
 from casrl.pretrain_cache import PretrainCache, decode_entry, encode_entry, pretrain_key
 from casrl.registry import disturbance_space, make_env, make_task, method_class
 from casrl.sinks import TIMING_METRICS, MetricsSink
+from casrl.source import loaded_fingerprint
 from casrl.spec import RunSpec
 
 PHASES = ("pretrain", "adapt", "eval")
@@ -249,6 +250,7 @@ def run(
     Raises :class:`RunStopped` when ``should_stop`` fires and ``FloatingPointError`` on a
     non-finite loss.  Returns a small summary (per-phase mean return and violation rate).
     """
+    library_source = loaded_fingerprint()  # taken before any lazy import: the code this call runs
     cfg = resolve_config(run_spec)
     set_threads(run_spec.threads)
     device = select_device(run_spec.device)
@@ -352,6 +354,8 @@ def run(
         # the host that ran this call (the episodes from resumed_from on): float results repeat
         # bit for bit only on the same kind of host, so a record says which kind made it
         **{f"host_{k}": " ".join(v) if isinstance(v, list) else v for k, v in host_info().items()},
+        # and which library: a forking worker's preloaded one (casrl.source.load_pinned), else the disk's
+        "library_source": library_source,
         **{
             phase: {"episodes": len(rows), "return": mean(rows, "return"), "violation_rate": mean(rows, "violation_rate")}
             for phase, rows in summary.items()

@@ -43,7 +43,8 @@ def test_the_fingerprint_names_the_bytes_and_only_the_bytes(tmp_path: Path) -> N
 
 
 def test_load_pinned_records_what_it_loaded(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(LOADED_ENV, raising=False)
+    monkeypatch.setenv(LOADED_ENV, "")  # recorded, so the pin load_pinned sets below is undone after the test
+    monkeypatch.delenv(LOADED_ENV)
     assert loaded_fingerprint() == source_fingerprint()  # no pin: the source on disk
     pinned = load_pinned()
     assert pinned == source_fingerprint()

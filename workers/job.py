@@ -39,7 +39,6 @@ from collections.abc import Callable
 from typing import Any
 
 from casrl.run import RunStopped
-from casrl.source import loaded_fingerprint
 from service.core import jobs as transitions
 from service.core import queries
 from service.core.artifacts import open_store
@@ -208,13 +207,11 @@ def _execute(
             stop=stop,
         )
         runner = load_runner(settings.runner)
-        source = loaded_fingerprint()  # the code this job runs (the worker's preloaded library), for its summary
         extra: dict[str, Any] = {}
         if settings.pretrain_cache and "pretrain_cache" in inspect.signature(runner).parameters:
             # the stored summary names the entry the job started from (pretrain_cache: key, hit)
             extra["pretrain_cache"] = ArtifactPretrainCache(open_store(settings.resolved_artifact_url, settings.artifact_options))
-        summary = {**runner(spec, sink, store, resume=True, should_stop=stop, on_episode=beat.on_episode, **extra),
-                   "library_source": source}
+        summary = runner(spec, sink, store, resume=True, should_stop=stop, on_episode=beat.on_episode, **extra)
     except RunStopped:
         beat.halt()
         return _stopped(db, settings, job_id, attempt, stop.reason or "stopped")

@@ -43,6 +43,7 @@ def export_cmd(
     import subprocess
     import time
 
+    from service.core import queries
     from service.core.models import ACTIVE_STATUSES
     from service.results.transfer import export_experiment
 
@@ -50,13 +51,19 @@ def export_cmd(
         console.print("[red]--exec runs after each export of --follow: add --follow[/red]")
         raise typer.Exit(2)
     db, artifacts = _store(database_url, artifact_url)
-    finished_before = 0
+    finished_before, exported_at_seq = 0, -1
     while True:
+        with db.read() as session:
+            seq = queries.event_seq(session, experiment_id)
+        if seq == exported_at_seq:  # no event since the last export (jobs waiting in a queue): nothing to write
+            time.sleep(every)
+            continue
         try:
             manifest = export_experiment(db, experiment_id, out, artifacts, checkpoints=checkpoints)
         except KeyError as exc:
             console.print(f"[red]no experiment {experiment_id} in {db.engine.url.render_as_string(hide_password=True)}[/red]")
             raise typer.Exit(1) from exc
+        exported_at_seq = seq if seq is not None else -1
         c = manifest["counts"]
         console.print(f"exported {experiment_id}: {c['jobs']} jobs {c['by_status']}, {c['metric_rows']} metric rows, "
                       f"{c['episode_rows']} episodes, {c['checkpoints']} checkpoints")
