@@ -4,8 +4,8 @@ methods:
 - name: casrl
   overrides:
     anp.replay_pretrain: true
-    planner.prior_constraint_until: 20
     ensemble.holdout_split: fixed
+    planner.prior_constraint_until: 20
 - name: oracle
   overrides: {}
 seeds:
@@ -21,9 +21,9 @@ overrides:
 grid:
   mode: grid
   size:
+    c_m: 3
     l: 3
     p_m: 3
-    c_m: 3
   axes: null
   episodes_per_cell: 1
   sample_episodes: null
