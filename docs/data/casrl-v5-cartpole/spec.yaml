@@ -4,9 +4,9 @@ methods:
 - name: casrl
   overrides:
     anp.replay_pretrain: true
-    planner.prior_constraint_until: 20
-    ensemble.holdout_split: fixed
     anp.updates_per_episode: 300
+    ensemble.holdout_split: fixed
+    planner.prior_constraint_until: 20
 - name: pets
   overrides:
     ensemble.holdout_split: fixed
@@ -25,9 +25,9 @@ overrides:
 grid:
   mode: grid
   size:
+    c_m: 3
     l: 3
     p_m: 3
-    c_m: 3
   axes: null
   episodes_per_cell: 1
   sample_episodes: null
