@@ -30,7 +30,7 @@ import torch
 
 from casrl import RunSpec
 from casrl.device import cpu_flags, select_device
-from casrl.models.anp import PlanningDecoder
+from casrl.models.planning_decoder import PlanningDecoder
 from casrl.models.ensemble import PlanningEnsemble
 from casrl.registry import make_env, make_task, method_class
 from casrl.run import resolve_config

@@ -13,7 +13,8 @@ import math
 import pytest
 import torch
 
-from casrl.models.anp import ANP, _attend
+from casrl.models.anp import ANP
+from casrl.models.attention import attend
 
 
 @pytest.fixture(autouse=True)
@@ -99,11 +100,11 @@ def test_attention_matches_softmax_definition():
     mask = torch.tensor([[True, True, False, True, False], [False] * 5])
     for scale in (0.5, 40.0):  # 40: |q||k| beyond the shift bound -> max-shift branch
         ref = torch.softmax((scale * q[:1]) @ k[:1, :, [0, 1, 3]].transpose(-1, -2), -1) @ v[:1, :, [0, 1, 3]]
-        out = _attend(scale * q, k, v, mask)
+        out = attend(scale * q, k, v, mask)
         torch.testing.assert_close(out[:1], ref, atol=1e-5, rtol=1e-5)
         assert torch.equal(out[1], torch.zeros_like(out[1]))  # no real key -> 0
         full = torch.softmax((scale * q) @ k.transpose(-1, -2), -1) @ v
-        torch.testing.assert_close(_attend(scale * q, k, v, None), full, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(attend(scale * q, k, v, None), full, atol=1e-5, rtol=1e-5)
 
 
 def test_batch_padding_and_empty_context():

@@ -11,7 +11,8 @@ import torch
 from casrl import RunSpec
 from casrl.envs.task import TaskSpec
 from casrl.methods.casrl import CASRL
-from casrl.models.anp import ANP, PlanningDecoder
+from casrl.models.anp import ANP
+from casrl.models.planning_decoder import PlanningDecoder
 from casrl.models.ensemble import GaussianEnsemble, fused_linear_available
 from casrl.planning.cem import CEMConfig
 from casrl.planning.mpc import MPCPlanner, PlannerConfig, keep_freed_memory_in_heap

@@ -16,7 +16,8 @@ import torch
 from casrl import RunSpec
 from casrl.buffer import Episode, pad_sets, split_context_target
 from casrl.methods.casrl import CASRL
-from casrl.models.anp import ANP, SetIndex, _attend, _attend_sets
+from casrl.models.anp import ANP
+from casrl.models.attention import SetIndex, attend, attend_sets
 from casrl.registry import make_env, make_task
 from casrl.run import resolve_config
 
@@ -83,12 +84,12 @@ def test_attention_on_sets_is_the_masked_attention():
     q = torch.randn(2, sum(sizes), 3, generator=gen)
     k = torch.randn(2, sum(sizes), 3, generator=gen) * 0.5
     v = torch.randn(2, sum(sizes), 5, generator=gen)
-    out = _attend_sets(q, k, v, SetIndex.of(sizes), scale=1.0)
+    out = attend_sets(q, k, v, SetIndex.of(sizes), scale=1.0)
     n = max(sizes)
     for i, (qi, ki, vi) in enumerate(zip(q.split(sizes, 1), k.split(sizes, 1), v.split(sizes, 1))):
         pad = lambda t: torch.nn.functional.pad(t, (0, 0, 0, n - t.shape[1]))[None]  # noqa: E731
         mask = (torch.arange(n) < sizes[i])[None]
-        ref = _attend(pad(qi), pad(ki), pad(vi), mask)[0, :, : sizes[i]]
+        ref = attend(pad(qi), pad(ki), pad(vi), mask)[0, :, : sizes[i]]
         torch.testing.assert_close(out.split(sizes, 1)[i], ref, rtol=1e-5, atol=1e-6)
 
 

@@ -19,7 +19,8 @@ from casrl.config import Config
 from casrl.envs.task import TaskSpec
 from casrl.methods.base import masked_mse
 from casrl.methods.model_based import LockstepCell, ModelBasedMethod
-from casrl.models.anp import ANP, ANPContext, PlanningDecoder
+from casrl.models.anp import ANP, ANPContext
+from casrl.models.planning_decoder import PlanningDecoder
 from casrl.planning.rollout import JointStep, StepFn
 
 

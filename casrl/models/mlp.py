@@ -1,4 +1,4 @@
-"""The plain MLP that the meta-learned dynamics and the PCPO networks share."""
+"""The plain MLP that g (the ANP), the meta-learned dynamics and the PCPO networks share."""
 
 from __future__ import annotations
 
