@@ -34,7 +34,10 @@ def select_queued(
 @app.command()
 def promote(
     job_ids: Annotated[list[str] | None, typer.Argument(help="job ids, first to run first")] = None,
-    experiment: Annotated[str | None, typer.Option("--experiment", "-e", help="select this experiment's queued jobs")] = None,
+    experiment: Annotated[
+        list[str] | None,
+        typer.Option("--experiment", "-e", help="select this experiment's queued jobs (repeatable: paired experiments, seed by seed)"),
+    ] = None,
     method: Annotated[list[str] | None, typer.Option("--method", "-m", help="only these methods (repeatable)")] = None,
     seed: Annotated[list[int] | None, typer.Option("--seed", "-s", help="only these seeds (repeatable)")] = None,
     api_url: Annotated[str | None, typer.Option(help="API base URL (CASRL_API_URL)")] = None,
@@ -43,15 +46,23 @@ def promote(
     """Run these queued jobs next: they move to the head of their queue, first given first.
 
     For example, before a stop, run the seed's cheap baselines ahead of the next long job:
-    ``casrl promote -e EXP -m pets -m maml -s 1``.
+    ``casrl promote -e EXP -m pets -m maml -s 1``.  Several ``-e`` interleave paired
+    experiments (a variant and its base at the same seeds) seed by seed: at each seed every
+    experiment's selected jobs in its own queue order, the experiments in the order given,
+    so a study stopped part-way holds complete pairs (``casrl promote -e VARIANT -e BASE``).
     """
     from service.cli.client import ApiError
 
     client = api_client(api_url, api_key)
     ids = list(job_ids or [])
-    if experiment is not None:
-        order = queue_order(client.experiment(experiment)["spec"])
-        ids += [j["id"] for j in select_queued(client.jobs(experiment), order, method or [], seed or [])]
+    if experiment:
+        picked: list[tuple[tuple[int, ...], str]] = []
+        for i, exp_id in enumerate(dict.fromkeys(experiment)):
+            order = queue_order(client.experiment(exp_id)["spec"])
+            for place, j in enumerate(select_queued(client.jobs(exp_id), order, method or [], seed or [])):
+                # one experiment: its own order; several: seed by seed, then the experiment, then its order
+                picked.append(((place,) if len(experiment) == 1 else (int(j["seed"]), i, place), j["id"]))
+        ids += [job_id for _key, job_id in sorted(picked)]
     elif method or seed:
         console.print("[red]--method and --seed select within an experiment: give --experiment[/red]")
         raise typer.Exit(2)

@@ -249,6 +249,33 @@ def test_casrl_promote_selects_within_an_experiment(
     assert CliRunner().invoke(app, ["promote"]).exit_code == 2  # neither ids nor an experiment
 
 
+def test_casrl_promote_interleaves_paired_experiments_seed_by_seed(
+    client: TestClient, api_settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``casrl promote -e VARIANT -e BASE``: at each seed the variant's jobs, then the base's, so pairs finish together."""
+    from typer.testing import CliRunner
+
+    from service.cli import app, jobs as cli_jobs
+    from service.cli.client import ApiClient
+
+    variant = client.post("/experiments", json={**SPEC, "name": "variant", "methods": ["casrl", "pets"], "seeds": 3},
+                          headers=AUTH).json()
+    base = client.post("/experiments", json={**SPEC, "name": "base", "methods": ["casrl"], "seeds": 3}, headers=AUTH).json()
+    api = ApiClient("http://testserver", KEY)
+    api.http = client
+    client.headers.update(AUTH)
+    monkeypatch.setattr(cli_jobs, "api_client", lambda url, key: api)
+    result = CliRunner().invoke(app, ["promote", "-e", variant["id"], "-e", base["id"], "-s", "2", "-s", "1"])
+    assert result.exit_code == 0, result.output
+    v = {(j["method"], j["seed"]): j["id"] for j in variant["jobs"]}
+    b = {j["seed"]: j["id"] for j in base["jobs"]}
+    want = [v["casrl", 1], v["pets", 1], b[1], v["casrl", 2], v["pets", 2], b[2]]
+    assert rq_queue(api_settings).job_ids[:6] == [f"{j}-a1" for j in want]
+    # without a seed filter every queued job of both moves, seed 0's pair first
+    CliRunner().invoke(app, ["promote", "-e", variant["id"], "-e", base["id"]])
+    assert rq_queue(api_settings).job_ids[:3] == [f"{j}-a1" for j in (v["casrl", 0], v["pets", 0], b[0])]
+
+
 def test_unknown_ids(client: TestClient) -> None:
     assert client.get("/experiments/exp_0000000000000000").status_code == 404
     assert client.get("/jobs/job_000000000000000000000000").status_code == 404
