@@ -31,6 +31,35 @@ def select_queued(
     return sorted(picked, key=lambda j: order.get((j["env"], j["method"], j["seed"]), len(order)))
 
 
+def queued_in_order(client: Any, experiments: list[str], methods: list[str], seeds: list[int]) -> list[str]:
+    """The experiments' queued jobs (of those methods and seeds) in the order they should run.
+
+    One experiment: its own queue order.  Several (a variant and its base at the same seeds):
+    seed by seed, at each seed the experiments in the order given, each in its own order, so
+    a study stopped part-way holds complete pairs.
+    """
+    picked: list[tuple[tuple[int, ...], str]] = []
+    unique = list(dict.fromkeys(experiments))
+    for i, exp_id in enumerate(unique):
+        order = queue_order(client.experiment(exp_id)["spec"])
+        for place, j in enumerate(select_queued(client.jobs(exp_id), order, methods, seeds)):
+            picked.append(((place,) if len(unique) == 1 else (int(j["seed"]), i, place), j["id"]))
+    return [job_id for _key, job_id in sorted(picked)]
+
+
+def promote_all(client: Any, ids: list[str]) -> dict[str, Any]:
+    """Moves ``ids`` to the head of their queues, the first given first: job id -> the API's answer or its ApiError."""
+    from service.cli.client import ApiError
+
+    outcome: dict[str, Any] = {}
+    for job_id in reversed(ids):  # each goes on the head: the first given ends up first
+        try:
+            outcome[job_id] = client.promote(job_id)
+        except ApiError as exc:
+            outcome[job_id] = exc
+    return outcome
+
+
 @app.command()
 def promote(
     job_ids: Annotated[list[str] | None, typer.Argument(help="job ids, first to run first")] = None,
@@ -56,13 +85,7 @@ def promote(
     client = api_client(api_url, api_key)
     ids = list(job_ids or [])
     if experiment:
-        picked: list[tuple[tuple[int, ...], str]] = []
-        for i, exp_id in enumerate(dict.fromkeys(experiment)):
-            order = queue_order(client.experiment(exp_id)["spec"])
-            for place, j in enumerate(select_queued(client.jobs(exp_id), order, method or [], seed or [])):
-                # one experiment: its own order; several: seed by seed, then the experiment, then its order
-                picked.append(((place,) if len(experiment) == 1 else (int(j["seed"]), i, place), j["id"]))
-        ids += [job_id for _key, job_id in sorted(picked)]
+        ids += queued_in_order(client, experiment, method or [], seed or [])
     elif method or seed:
         console.print("[red]--method and --seed select within an experiment: give --experiment[/red]")
         raise typer.Exit(2)
@@ -73,12 +96,7 @@ def promote(
     if not ids:
         console.print("no queued job matches: nothing to promote")
         raise typer.Exit(1)
-    outcome: dict[str, dict[str, Any] | ApiError] = {}
-    for job_id in reversed(ids):  # each goes on the head: the first given ends up first
-        try:
-            outcome[job_id] = client.promote(job_id)
-        except ApiError as exc:
-            outcome[job_id] = exc
+    outcome = promote_all(client, ids)
     for job_id in ids:  # reported in the order they will run
         res = outcome[job_id]
         if isinstance(res, ApiError):

@@ -54,8 +54,22 @@ def up(
         Path | None,
         typer.Option("--submit", exists=True, dir_okay=False, help="submit this spec, wait for it, print a summary, stop"),
     ] = None,
+    resume: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--resume", exists=True, file_okay=False,
+            help="an export folder to continue here (repeatable): imported, its spec submitted again before any "
+                 "worker starts; several interleave seed by seed",
+        ),
+    ] = None,
 ) -> None:
-    """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything."""
+    """Redis (or an embedded one), the API and N workers, all local; Ctrl-C stops everything.
+
+    ``--resume`` continues studies whose store was lost: each export folder is imported into
+    this stack's store and its spec submitted again (finished jobs kept, the rest queued from
+    their start, or from a checkpoint the export carries), and the queued jobs of all of them
+    are put in one order, seed by seed, before the first worker starts.
+    """
     from service.api.server import effective_host
     from service.cli.stack import StartError, port_taken
     from service.cli.stack import up as run_stack
@@ -65,6 +79,7 @@ def up(
     if submit_spec is not None:
         then = lambda api_url: _submit_and_wait(submit_spec, api_url, settings)  # noqa: E731
     settings = settings_from(data_dir=data_dir)
+    prepare = (lambda api_url: _resume(list(resume), api_url, settings)) if resume else None  # noqa: E731
     # before anything starts: a taken port would otherwise surface seconds later as 'api exited with 3'
     host = effective_host(settings)
     taken = port_taken(host, port)
@@ -73,12 +88,46 @@ def up(
                       f"Stop that one, or start this stack on a free port: casrl up --port {port + 1}", soft_wrap=True)
         raise typer.Exit(1)
     try:
-        code = run_stack(settings, workers=workers, port=port, then=then)
+        code = run_stack(settings, workers=workers, port=port, then=then, before_workers=prepare)
     except StartError as exc:
         hint = f"; start on a free port with --port {port + 1}" if "address already in use" in exc.cause.lower() else ""
         console.print(f"casrl up: {exc}{hint}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1) from exc
     raise typer.Exit(code)
+
+
+def _resume(folders: list[Path], api_url: str, settings: Settings) -> None:
+    """``casrl up --resume``: import each export, submit its spec again, queue them all seed by seed."""
+    import yaml
+
+    from service.cli.client import ApiClient, ApiError
+    from service.cli.experiments import reuse_line
+    from service.cli.jobs import promote_all, queued_in_order
+    from service.cli.stack import StartError
+    from service.cli.transfer import open_store_of
+    from service.results.transfer import ExportError, import_export
+
+    db, artifacts = open_store_of(settings)
+    client = ApiClient(api_url, settings.api_key)
+    resumed: list[tuple[str, Path]] = []
+    for folder in folders:
+        try:
+            imported = import_export(db, folder, artifacts)
+            exp = client.submit(yaml.safe_load((folder / "spec.yaml").read_text()))
+        except (ExportError, ApiError) as exc:
+            raise StartError(f"--resume {folder}: refused", str(exc)) from exc
+        if exp["id"] != imported.experiment_id:
+            raise StartError(f"--resume {folder}: refused", f"its spec.yaml submits {exp['id']}, not the exported "
+                             f"{imported.experiment_id} (edited since the export?)")
+        console.print(f"casrl up: resumed {exp['id']} from {folder}: {reuse_line(exp)}", soft_wrap=True)
+        resumed.append((exp["id"], folder))
+    ids = queued_in_order(client, [e for e, _ in resumed], [], [])
+    refused = [j for j, res in promote_all(client, ids).items() if isinstance(res, ApiError)]
+    if refused:
+        console.print(f"[yellow]casrl up: {len(refused)} queued jobs could not be ordered[/yellow] ({', '.join(refused)})")
+    console.print(f"casrl up: {len(ids)} queued jobs, seed by seed. Keep each folder current while they run:", soft_wrap=True)
+    for exp_id, folder in resumed:
+        console.print(f"  casrl export {exp_id} --out {folder} --follow", soft_wrap=True)
 
 
 def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:

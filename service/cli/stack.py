@@ -271,11 +271,15 @@ class Stack:
         out.close()
         child.started_at = time.monotonic()
 
-    def start(self, timeout: float = 90.0, abort: threading.Event | None = None) -> None:
+    def start(
+        self, timeout: float = 90.0, abort: threading.Event | None = None, before_workers: Callable[[str], None] | None = None
+    ) -> None:
         """Starts Redis (embedded unless one answers), the API and the workers; returns once the API is healthy.
 
         ``abort`` set (Ctrl-C or SIGTERM during start-up) raises :class:`Interrupted` at the
-        next poll, so the caller's clean-up stops whatever has started.
+        next poll, so the caller's clean-up stops whatever has started.  ``before_workers``
+        runs with the API's URL once the API is healthy and before any worker starts (the
+        queue it leaves is the order the workers take: ``casrl up --resume``).
         """
         self.settings.data_dir.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(parents=True, exist_ok=True)
@@ -299,8 +303,18 @@ class Stack:
         }
         self.children = [Child("api", ["serve", "--port", str(self.port)])]
         self.children += [Child(f"worker-{i + 1}", ["worker"]) for i in range(self.workers)]
-        for child in self.children:
+        for child in self.children if before_workers is None else self.children[:1]:
             self._spawn(child)
+        self._await_api(timeout, abort)
+        if before_workers is not None:
+            before_workers(self.api_url)
+            for child in self.children[1:]:
+                self._spawn(child)
+        self._thread = threading.Thread(target=self._supervise, name="casrl-supervisor", daemon=True)
+        self._thread.start()
+
+    def _await_api(self, timeout: float, abort: threading.Event | None) -> None:
+        """Until the API answers ``/health``; a child that exits meanwhile, or the deadline, is a StartError."""
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -320,8 +334,6 @@ class Stack:
                 raise StartError("the API did not become healthy in time", log_cause(self.logs / "api.log", api.log_start),
                                  self.logs / "api.log")
             time.sleep(0.2)
-        self._thread = threading.Thread(target=self._supervise, name="casrl-supervisor", daemon=True)
-        self._thread.start()
 
     # ------------------------------------------------------------------ supervision
     def _note(self, message: str) -> None:
@@ -432,7 +444,13 @@ class Stack:
         self.children.clear()
 
 
-def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[str], int] | None = None) -> int:
+def up(
+    settings: Settings,
+    workers: int = 1,
+    port: int = 8000,
+    then: Callable[[str], int] | None = None,
+    before_workers: Callable[[str], None] | None = None,
+) -> int:
     """Runs the stack until Ctrl-C or SIGTERM, or, with ``then``, until ``then(api_url)`` returns.
 
     The signal handlers only set an event; they never raise.  An exception raised from a
@@ -465,7 +483,7 @@ def up(settings: Settings, workers: int = 1, port: int = 8000, then: Callable[[s
     previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            stack.start(abort=stop)
+            stack.start(abort=stop, before_workers=before_workers)
         except Interrupted:
             return 128 + received[0]
         print(f"casrl up: API {stack.api_url}  workers {workers}  data {Path(settings.data_dir).resolve()}", flush=True)

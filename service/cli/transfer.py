@@ -10,15 +10,19 @@ import typer
 from service.cli.app import app, console, settings_from
 
 
-def _store(database_url: str | None, artifact_url: str | None) -> tuple[Any, Any]:
-    """The database (migrated) and the artifact store the settings name, or the ones given."""
+def open_store_of(settings: Any) -> tuple[Any, Any]:
+    """The database (migrated) and the artifact store ``settings`` name."""
     from service.core.artifacts import open_store
     from service.core.db import Database, migrate
 
-    settings = settings_from(database_url=database_url, artifact_url=artifact_url)
     db = Database.from_url(settings.resolved_database_url)
     migrate(db.engine)
     return db, open_store(settings.resolved_artifact_url, settings.artifact_options)
+
+
+def _store(database_url: str | None, artifact_url: str | None) -> tuple[Any, Any]:
+    """The database (migrated) and the artifact store the settings name, or the ones given."""
+    return open_store_of(settings_from(database_url=database_url, artifact_url=artifact_url))
 
 
 @app.command("export")
