@@ -34,7 +34,7 @@ def _linear_chain(seq: nn.Sequential) -> list[tuple[Tensor, Tensor | None, str]]
         elif isinstance(mod, nn.ReLU):
             w, b, _ = chain[-1]
             chain[-1] = (w, b, "relu")
-        else:  # pragma: no cover - mlp builds only Linear and ReLU
+        else:  # pragma: no cover - the ANP builds its MLPs with ReLU only
             raise TypeError(f"unexpected module {mod!r}")
     return chain
 

@@ -97,7 +97,13 @@ def up(
 
 
 def _resume(folders: list[Path], api_url: str, settings: Settings) -> None:
-    """``casrl up --resume``: import each export, submit its spec again, queue them all seed by seed."""
+    """``casrl up --resume``: import each export, submit its spec again, queue them all seed by seed.
+
+    Every check that can refuse a folder runs before its submission, so a refused resume
+    leaves no experiment behind: the spec must submit back into the experiment just
+    imported (not a new one, as it would when the export's jobs were planned by another
+    library version, nor a newer one of the same name already in this store).
+    """
     import yaml
 
     from service.cli.client import ApiClient, ApiError
@@ -105,7 +111,9 @@ def _resume(folders: list[Path], api_url: str, settings: Settings) -> None:
     from service.cli.jobs import promote_all, queued_in_order
     from service.cli.stack import StartError
     from service.cli.transfer import open_store_of
-    from service.results.transfer import ExportError, import_export
+    from service.experiments.resubmit import find_home, keyed_plans
+    from service.experiments.spec import ExperimentSpec
+    from service.results.transfer import import_export
 
     db, artifacts = open_store_of(settings)
     client = ApiClient(api_url, settings.api_key)
@@ -113,21 +121,40 @@ def _resume(folders: list[Path], api_url: str, settings: Settings) -> None:
     for folder in folders:
         try:
             imported = import_export(db, folder, artifacts)
-            exp = client.submit(yaml.safe_load((folder / "spec.yaml").read_text()))
-        except (ExportError, ApiError) as exc:
-            raise StartError(f"--resume {folder}: refused", str(exc)) from exc
-        if exp["id"] != imported.experiment_id:
-            raise StartError(f"--resume {folder}: refused", f"its spec.yaml submits {exp['id']}, not the exported "
-                             f"{imported.experiment_id} (edited since the export?)")
-        console.print(f"casrl up: resumed {exp['id']} from {folder}: {reuse_line(exp)}", soft_wrap=True)
+            raw = yaml.safe_load((folder / "spec.yaml").read_text())
+            spec = ExperimentSpec.model_validate(raw)
+            with db.read() as session:
+                home = find_home(session, spec.name, [key for _run, key in keyed_plans(spec)])
+            if home is None or home.id != imported.experiment_id:
+                where = "a new experiment" if home is None else f"{home.id}, a newer experiment of that name in this store"
+                raise StartError(f"--resume {folder}: refused", f"its spec would resume {where}, not the exported "
+                                 f"{imported.experiment_id}" + (" (its jobs were planned by another library version: run "
+                                 "keys differ; resume it from a checkout of the commit that ran it)" if home is None else ""))
+            exp = client.submit(raw)
+        except StartError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure here is one line, and the stack stops before a worker starts
+            message = str(exc) if isinstance(exc, ApiError) else f"{type(exc).__name__}: {exc}"
+            raise StartError(f"--resume {folder}: refused", message) from exc
+        console.print(f"casrl up: resumed {exp['id']} from {folder}: {reuse_line(exp)}", soft_wrap=True, markup=False,
+                      highlight=False)
         resumed.append((exp["id"], folder))
-    ids = queued_in_order(client, [e for e, _ in resumed], [], [])
-    refused = [j for j, res in promote_all(client, ids).items() if isinstance(res, ApiError)]
+    try:
+        ids = queued_in_order(client, [e for e, _ in resumed], [], [])
+        refused = [j for j, res in promote_all(client, ids).items() if isinstance(res, ApiError)]
+    except Exception as exc:  # noqa: BLE001 - as above
+        raise StartError("--resume: the queued jobs could not be ordered", f"{type(exc).__name__}: {exc}") from exc
     if refused:
         console.print(f"[yellow]casrl up: {len(refused)} queued jobs could not be ordered[/yellow] ({', '.join(refused)})")
     console.print(f"casrl up: {len(ids)} queued jobs, seed by seed. Keep each folder current while they run:", soft_wrap=True)
+    env = _data_dir_env(settings)
     for exp_id, folder in resumed:
-        console.print(f"  casrl export {exp_id} --out {folder} --follow", soft_wrap=True)
+        console.print(f"  {env}casrl export {exp_id} --out {folder} --follow", soft_wrap=True, markup=False, highlight=False)
+
+
+def _data_dir_env(settings: Settings) -> str:
+    """``CASRL_DATA_DIR=... `` when the stack's data dir is not the default, so a printed command reads this store."""
+    return f"CASRL_DATA_DIR={settings.data_dir} " if settings.data_dir != Settings().data_dir else ""
 
 
 def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
@@ -147,7 +174,7 @@ def _submit_and_wait(spec: Path, api_url: str, settings: Settings) -> int:
     console.print(f"status: {final['progress']['status']}")
     console.print(f"results: database {settings.resolved_database_url}, checkpoints {settings.resolved_artifact_url}/jobs/")
     own = settings.data_dir != Settings().data_dir
-    env = f"CASRL_DATA_DIR={settings.data_dir} " if own else ""
+    env = _data_dir_env(settings)
     # the commands as they must be typed again: this stack's data dir and, off the default port, its port and URL
     default_url = Settings().api_url.rstrip("/")
     port = api_url.rsplit(":", 1)[-1]

@@ -308,6 +308,8 @@ class Stack:
         self._await_api(timeout, abort)
         if before_workers is not None:
             before_workers(self.api_url)
+            if abort is not None and abort.is_set():  # Ctrl-C while it ran: no worker starts
+                raise Interrupted("stopped during start-up")
             for child in self.children[1:]:
                 self._spawn(child)
         self._thread = threading.Thread(target=self._supervise, name="casrl-supervisor", daemon=True)

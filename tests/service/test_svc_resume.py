@@ -89,3 +89,32 @@ def test_up_resume_of_a_folder_that_is_not_an_export_starts_nothing(tmp_path: Pa
         out = reap(up)
     assert "--resume" in out and "refused" in out and "experiment.json" in out, out
     assert not (tmp_path / "casrl-data" / "logs" / "worker-1.log").exists()  # refused before any worker started
+
+
+@pytest.mark.timeout(120)
+def test_up_resume_refuses_before_submitting_when_the_spec_would_resume_another_experiment(
+    tmp_path: Path, redis_url: str
+) -> None:
+    """A newer experiment of the same name in the store would take the resubmission: refused, nothing left queued."""
+    from sqlalchemy import func, select
+
+    from service.core.models import Experiment, Job
+    from service.results.transfer import import_export
+
+    source = make_settings(tmp_path / "src", f"sqlite:///{tmp_path / 'src.db'}", redis_url)
+    _exported(source, VARIANT, tmp_path / "older")
+    _exported(source, VARIANT, tmp_path / "newer")  # the same spec again: a second experiment of that name
+    (tmp_path / "casrl-data").mkdir()  # the store `casrl up` opens in its working directory
+    store = Database.from_url(f"sqlite:///{tmp_path / 'casrl-data' / 'casrl.db'}")
+    migrate(store.engine)
+    newer = import_export(store, tmp_path / "newer").experiment_id
+    up = spawn_up(tmp_path, "--workers", "1", "--port", str(free_port()), "--resume", str(tmp_path / "older"))
+    try:
+        assert up.wait(timeout=90) == 1
+    finally:
+        out = reap(up)
+    assert "refused" in out and f"{newer}, a newer experiment of that name" in out, out
+    with store.read() as s:
+        assert s.scalar(select(func.count()).select_from(Experiment)) == 2  # the two imports, no third
+        assert set(s.scalars(select(Job.status))) == {"cancelled"}  # imported unfinished, and nothing queued since
+    assert not (tmp_path / "casrl-data" / "logs" / "worker-1.log").exists()
