@@ -125,17 +125,15 @@ def _resume(folders: list[Path], api_url: str, settings: Settings) -> None:
             spec = ExperimentSpec.model_validate(raw)
             with db.read() as session:
                 home = find_home(session, spec.name, [key for _run, key in keyed_plans(spec)])
-            if home is None or home.id != imported.experiment_id:
-                where = "a new experiment" if home is None else f"{home.id}, a newer experiment of that name in this store"
-                raise StartError(f"--resume {folder}: refused", f"its spec would resume {where}, not the exported "
-                                 f"{imported.experiment_id}" + (" (its jobs were planned by another library version: run "
-                                 "keys differ; resume it from a checkout of the commit that ran it)" if home is None else ""))
-            exp = client.submit(raw)
-        except StartError:
-            raise
+            exp = client.submit(raw) if home is not None and home.id == imported.experiment_id else None
         except Exception as exc:  # noqa: BLE001 - any failure here is one line, and the stack stops before a worker starts
             message = str(exc) if isinstance(exc, ApiError) else f"{type(exc).__name__}: {exc}"
             raise StartError(f"--resume {folder}: refused", message) from exc
+        if exp is None:  # the submission would go elsewhere: refused before it was made
+            where = "a new experiment" if home is None else f"{home.id}, a newer experiment of that name in this store"
+            raise StartError(f"--resume {folder}: refused", f"its spec would resume {where}, not the exported "
+                             f"{imported.experiment_id}" + (" (its jobs were planned by another library version: run "
+                             "keys differ; resume it from a checkout of the commit that ran it)" if home is None else ""))
         console.print(f"casrl up: resumed {exp['id']} from {folder}: {reuse_line(exp)}", soft_wrap=True, markup=False,
                       highlight=False)
         resumed.append((exp["id"], folder))
